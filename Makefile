@@ -3,13 +3,16 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.fp-adapter-installed
 
-.PHONY: install demo test test-slow lint bench
+.PHONY: install demo press test test-slow lint bench reproduce
 install: $(STAMP)
 $(STAMP): pyproject.toml scripts/install.sh
 	bash scripts/install.sh $(VENV)
 	touch $@
 
 demo: install
+	$(BIN)/python examples/flip_pybullet.py --out results/flip_pybullet
+
+press: install
 	$(BIN)/python examples/press_and_slide.py --backend pybullet --plot press_and_slide.png
 
 test: install
@@ -23,3 +26,6 @@ lint: install
 
 bench: install
 	$(BIN)/fp-adapter bench controller --backend pybullet --json
+
+reproduce: install
+	PATH=$(abspath $(BIN)):$$PATH bash scripts/reproduce.sh runs

@@ -14,6 +14,7 @@ import click
 from fp_adapter import __version__
 
 BACKENDS = click.Choice(["pybullet", "sapien"])
+METHODS = ("global", "global+scheduler", "force-policy")  # fp_adapter.rollout.METHODS
 
 
 class PluginCommandsGroup(click.Group):
@@ -186,13 +187,26 @@ def collect(task: str, backend: str, episodes: int, out: str, seed: int, workers
 
 
 @cli.command()
-def tasks() -> None:
-    """List the tasks, their stages and tools."""
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+def tasks(as_json: bool) -> None:
+    """List the tasks, their stages, tools, force bands and object variants (`eval --variant`).
+
+    JSON: {task: {stages, half_credit, tool, force_band_n, duration_s, variants: {name:
+    overrides}}}."""
     from sims.tasks import TASKS
 
+    if as_json:
+        click.echo(json.dumps({name: {
+            "stages": list(cls.stages), "half_credit": list(cls.half_credit),
+            "tool": cls.tool.name, "force_band_n": list(cls.force_band_n),
+            "duration_s": cls.duration_s, "variants": cls.variants}
+            for name, cls in sorted(TASKS.items())}, default=str))
+        return
     for name, cls in sorted(TASKS.items()):
+        extra = sorted(set(cls.variants) - {"default"})
         click.echo(f"{name:>14}: stages {', '.join(cls.stages)}; tool {cls.tool.name}; "
-                   f"force band {cls.force_band_n[0]:g}-{cls.force_band_n[1]:g} N")
+                   f"force band {cls.force_band_n[0]:g}-{cls.force_band_n[1]:g} N"
+                   + (f"; variants {', '.join(extra)}" if extra else ""))
 
 
 @cli.command("inspect")
@@ -301,7 +315,9 @@ def plugins_cmd(as_json: bool) -> None:
 @click.option("--backend", default="pybullet", show_default=True,
               help="Simulation backend (pybullet, sapien, or a plug-in's).")
 @click.option("--local", "local_ckpt", default=None, metavar="CKPT",
-              help="Local force policy checkpoint: not integrated yet, exits 2 saying so.")
+              help="Local force policy checkpoint (`fp-adapter train`): runs method force-policy.")
+@click.option("--method", type=click.Choice(METHODS), default=None,
+              help="[default: force-policy with --local, else global+scheduler]")
 @click.option("--trials", type=click.IntRange(1, 10000), default=1, show_default=True)
 @click.option("--seed", type=int, default=0, show_default=True,
               help="Trial k uses layout seed SEED + k.")
@@ -322,7 +338,8 @@ def plugins_cmd(as_json: bool) -> None:
                    "fp_adapter entry point) into this directory instead of running trials.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 def wrap_cmd(file: str | None, policy_name: str | None, task: str, backend: str,
-             local_ckpt: str | None, trials: int, seed: int, latency_s: float | None,
+             local_ckpt: str | None, method: str | None, trials: int, seed: int,
+             latency_s: float | None,
              deadline_s: float, options: tuple[str, ...], image_size: int | None,
              max_seconds: float | None, save_plugin: str | None, as_json: bool) -> None:
     """Run the policy in FILE as the global plug-in of TASK and print stage-wise results.
@@ -331,8 +348,8 @@ def wrap_cmd(file: str | None, policy_name: str | None, task: str, backend: str,
     object of a supported shape (reset() + __call__(obs); LeRobot-style select_action /
     predict_action_chunk; an infer(obs) client; a function of obs). The policy is validated on
     one observation first (deadline, chunk shape, finite values, increasing time stamps), then
-    runs at 1 kHz through the scheduler and the hybrid controller. The local force policy is
-    not integrated yet: the method is global+scheduler. JSON keys as the evaluation: task,
+    runs at 1 kHz through the scheduler and the hybrid controller; with --local the local force
+    policy joins it (method force-policy). JSON keys as the evaluation: task,
     backend, method, policy, privileged, trials, stages, final, success_rate, the task's
     metrics (pushed_distance_cm for the flip), max_contact_force_n, faults, scheduler_faults,
     per_trial, note, plugin, validation.
@@ -340,7 +357,8 @@ def wrap_cmd(file: str | None, policy_name: str | None, task: str, backend: str,
     from fp_adapter.wrap import WrapRequest, parse_options, wrap
 
     req = WrapRequest(file=file, policy=policy_name, task=task, backend=backend,
-                      local=local_ckpt, trials=trials, seed=seed, latency_s=latency_s,
+                      local=local_ckpt, method=method, trials=trials, seed=seed,
+                      latency_s=latency_s,
                       deadline_s=deadline_s, options=parse_options(options),
                       image_size=image_size, max_seconds=max_seconds, save_plugin=save_plugin)
 
@@ -582,6 +600,146 @@ def bench_local_policy_cmd(ckpt: str | None, steps: int, threads: int, as_json: 
     _emit(bench_local_policy(ckpt, steps=steps, threads=threads), as_json)
 
 
+@cli.command("eval")
+@click.option("--task", required=True, help="Task name (see `fp-adapter tasks`); 'flip' = "
+                                            "push-and-flip.")
+@click.option("--backend", default="pybullet", show_default=True,
+              help="Simulation backend (pybullet, sapien, or a plug-in's).")
+@click.option("--policy", required=True,
+              help="Global policy: a plug-in FILE.py, an installed policy's name, or a reference "
+                   "plug-in: scripted-privileged, vision-global.")
+@click.option("--policy-name", default=None, help="Which policy of the file, when it has several.")
+@click.option("--option", "options", multiple=True, metavar="KEY=VALUE",
+              help="Passed to the policy's factory; repeatable.")
+@click.option("--local", "local_ckpt", default=None, metavar="CKPT",
+              help="Local force policy checkpoint (method force-policy).")
+@click.option("--method", type=click.Choice(METHODS), default=None,
+              help="global: the global policy alone, sequential execution; global+scheduler; "
+                   "force-policy [default: force-policy with --local, else global+scheduler].")
+@click.option("--trials", type=click.IntRange(1, 10000), default=10, show_default=True)
+@click.option("--seed", type=int, default=20000, show_default=True,
+              help="Trial k uses layout seed SEED + k (held out: demos use lower seeds).")
+@click.option("--workers", type=click.IntRange(1, 256), default=1, show_default=True,
+              help="Parallel trial processes (or Ray actors).")
+@click.option("--executor", type=click.Choice(["local", "ray"]), default="local",
+              show_default=True, help="local: processes on this machine; ray: a Ray cluster "
+                                      "(pip install 'fp-adapter[ray]'; RAY_ADDRESS).")
+@click.option("--variant", default="default", show_default=True,
+              help="Object variant of the task (generalisation; see `fp-adapter tasks --json`).")
+@click.option("--push", "push_force", default=None, metavar="FX,FY,FZ",
+              help="Scripted external push on the arm during contact (N, world axes).")
+@click.option("--push-duration", type=click.FloatRange(0.001, 60.0), default=0.5,
+              show_default=True, help="s")
+@click.option("--push-delay", type=click.FloatRange(0.0, 60.0), default=0.5, show_default=True,
+              help="s after the trigger")
+@click.option("--push-trigger", default="contact", show_default=True,
+              help="contact, phase:<name> or time")
+@click.option("--push-link", default=None, help="Robot link pushed [default: a forearm link].")
+@click.option("--latency", "latency_s", type=click.FloatRange(0.0, 10.0), default=None,
+              help="Inject the global inference latency (s) [default: measured].")
+@click.option("--local-latency", "local_latency_s", type=click.FloatRange(0.0, 1.0), default=None,
+              help="Inject the local inference latency (s) [default: measured].")
+@click.option("--image-size", type=click.IntRange(16, 1024), default=None,
+              help="Square camera renders in px [default: the policy's image_size, else 128].")
+@click.option("--max-seconds", type=click.FloatRange(0.1, 600.0), default=None,
+              help="Cap on simulated seconds per trial [default: the task's duration].")
+@click.option("--demos", type=click.Path(exists=True, file_okay=False), default=None,
+              help="Demonstrations whose contact-force band the plots and in_band_fraction use.")
+@click.option("--video", is_flag=True, help="Save an annotated mp4 per trial.")
+@click.option("--out", "out_dir", type=click.Path(file_okay=False), default="results",
+              show_default=True, help="Results directory (JSON, traces, plots, videos).")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+def eval_cmd(task: str, backend: str, policy: str, policy_name: str | None,
+             options: tuple[str, ...], local_ckpt: str | None, method: str | None, trials: int,
+             seed: int, workers: int, executor: str, variant: str, push_force: str | None,
+             push_duration: float, push_delay: float, push_trigger: str, push_link: str | None,
+             latency_s: float | None, local_latency_s: float | None, image_size: int | None,
+             max_seconds: float | None, demos: str | None, video: bool, out_dir: str,
+             as_json: bool) -> None:
+    """Evaluate METHOD on TASK: stage-wise success over TRIALS held-out seeds, in parallel.
+
+    Writes OUT/<task>__<backend>__<method>__<policy>[...].json (keys: task, backend, method,
+    policy, trials, seed, stage_names, stages (accumulated stage-wise success, half credit as
+    the paper), final, ci95 (95% CI per stage, as the paper's supplementary table),
+    success_rate, pushed_distance_cm (+ _std, _max; flip), max_contact_force_n, faults,
+    scheduler_faults, local_authority_fraction, local, local_labels, local_train_backend,
+    variant, disturbance, in_band_fraction (with --demos), per_trial, command), a 50 Hz trace
+    per trial, a force-profile plot and, with --video, an mp4 per trial. `fp-adapter report OUT`
+    turns a directory of results into the paper's tables.
+    """
+    from fp_adapter.evaluation import EvalSpec, run_eval, stage_line, summary_view, write_results
+    from fp_adapter.wrap import parse_options
+
+    method = method or ("force-policy" if local_ckpt else "global+scheduler")
+    disturbance = None
+    if push_force is not None:
+        try:
+            force = tuple(float(x) for x in push_force.split(","))
+        except ValueError:
+            raise click.BadParameter(f"{push_force!r}: expected FX,FY,FZ in N",
+                                     param_hint="--push") from None
+        disturbance = {"force": force, "duration_s": push_duration, "delay_s": push_delay,
+                       "trigger": push_trigger}
+        if push_link:
+            disturbance["link"] = push_link
+    spec = EvalSpec(task=task, policy=policy, method=method, backend=backend, local=local_ckpt,
+                    trials=trials, seed=seed, workers=workers, executor=executor,
+                    variant=variant, options=parse_options(options), policy_name=policy_name,
+                    latency_s=latency_s, local_latency_s=local_latency_s,
+                    image_size=image_size, max_seconds=max_seconds, disturbance=disturbance,
+                    demos=demos, video=video)
+    bar = None
+    if not as_json:
+        from tqdm import tqdm
+
+        bar = tqdm(total=trials, desc=f"{task} {method}", unit="trial", file=sys.stderr)
+
+    def on_trial(r: dict) -> None:
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix_str(f"seed {r['seed']}: " + " ".join(
+                f"{n} {v:g}" for n, v in r["stages"].items()))
+
+    try:
+        res = run_eval(spec, on_trial)
+    finally:
+        if bar is not None:
+            bar.close()
+    written = write_results(res, out_dir)
+    if as_json:
+        click.echo(json.dumps({**summary_view(res), "files": written}))
+        return
+    click.echo(stage_line(res))
+    click.echo(f"wrote {written['result']}" + (f", {written['plot']}" if "plot" in written
+                                                 else ""))
+
+
+@cli.command("report")
+@click.argument("results_dir", type=click.Path(exists=True, file_okay=False))
+@click.option("--out", "out_path", type=click.Path(dir_okay=False), default=None,
+              help="Markdown file [default: RESULTS_DIR/report.md].")
+@click.option("--plots/--no-plots", default=True, show_default=True,
+              help="Also write RESULTS_DIR/plots/final_success.png.")
+def report_cmd(results_dir: str, out_path: str | None, plots: bool) -> None:
+    """Turn the `fp-adapter eval` results in RESULTS_DIR into the paper-style tables (Table II,
+    final success with 95% CI, pushed distance, scheduler, IF ablation, contact robustness,
+    generalisation, cross-simulator) as markdown, each row with the command that produced it."""
+    from pathlib import Path
+
+    from fp_adapter.report import load_results, write_report
+
+    out = Path(out_path) if out_path else Path(results_dir) / "report.md"
+    path = write_report(results_dir, out)
+    click.echo(f"wrote {path}")
+    if plots:
+        from fp_adapter.eval_plots import plot_stage_bars
+
+        png = Path(results_dir) / "plots" / "final_success.png"
+        png.parent.mkdir(parents=True, exist_ok=True)
+        png = plot_stage_bars(load_results(results_dir), png)
+        click.echo(f"wrote {png}")
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``fp-adapter`` console script."""
     debug = "--debug" in (argv if argv is not None else sys.argv[1:])
@@ -595,10 +753,11 @@ def main(argv: list[str] | None = None) -> int:
     except click.ClickException as exc:
         exc.show()
         return 2
-    except (ValueError, FileNotFoundError, RuntimeError) as exc:
+    except (ValueError, FileNotFoundError, RuntimeError, KeyError) as exc:
         if debug:
             raise
-        click.echo(f"fp-adapter: error: {exc}", err=True)
+        msg = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
+        click.echo(f"fp-adapter: error: {msg}", err=True)
         return 2
     return 0
 

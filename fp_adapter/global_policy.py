@@ -228,10 +228,13 @@ def derive_phi(obs: Mapping[str, Any], chunk: ActionChunk) -> np.ndarray:
 class GlobalPolicyAdapter:
     """Wraps a user policy as the scheduler's ``GlobalPolicy``: ``reset()`` and
     ``__call__(Observation) -> ActionChunk`` (with ``t_obs = obs.t`` and a phi). ``label`` names
-    the policy in messages; ``call_name`` the user method that inference calls."""
+    the policy in messages; ``call_name`` the user method that inference calls.
+    ``always_derive_phi``: replace the policy's own phi by :func:`derive_phi` (set when the local
+    force policy was trained on derived phi, which any global policy can supply)."""
 
     shape = "native"
     call_name = "__call__"
+    always_derive_phi = False
 
     def __init__(self, target: Any, label: str = "policy") -> None:
         self.target = target
@@ -254,7 +257,7 @@ class GlobalPolicyAdapter:
     def __call__(self, obs: Observation) -> ActionChunk:
         d = observation_dict(obs)
         chunk = to_action_chunk(self.infer(d), float(obs.t), self.action_dt)
-        if chunk.phi is None:
+        if chunk.phi is None or self.always_derive_phi:
             self.phi_derived = True
             chunk = replace(chunk, phi=derive_phi(d, chunk))
         return chunk

@@ -87,9 +87,17 @@ PROPRIO_FEATURES = (
     "f_x", "f_y", "f_z", "m_x", "m_y", "m_z",  # N, N*m, TCP(t) axes
     "up_x", "up_y", "up_z",  # world +z in TCP(k) axes
 )
+FORCE_COLUMNS = slice(9, 15)  # f_x .. m_z in PROPRIO_FEATURES
 _TIME_TOL = 1e-9  # s: a sample stamped at the query time counts as "at or before" it
 _STD_FLOOR = 1e-3
 _WRENCH_STD_FLOOR = 0.1  # N / N*m
+# Floors of the input standard deviations, in each feature's units: what a deployment may vary
+# that the demonstrations did not (a scripted expert never tilts its tool, so the rotation and
+# gravity features are constant in the demos: a 1e-3 floor would turn a 1 degree tilt at
+# deployment into a 17-sigma input). 2 mm, 0.05 (~3 degrees), 0.5 N, 0.05 N*m, 0.05.
+PROPRIO_STD_FLOOR = np.array([2e-3] * 3 + [0.05] * 6 + [0.5] * 3 + [0.05] * 3 + [0.05] * 3,
+                             dtype=np.float32)
+PHI_STD_FLOOR = 0.02  # phi values (derived phi: m, rot6d, image intensities in [0, 1])
 
 
 # -- streams and geometry -----------------------------------------------------------------------
@@ -452,9 +460,17 @@ class LocalDataset:
         return np.stack(out)
 
     def batch(self, items: np.ndarray, rng: np.random.Generator,
-              shift_px: int = 0) -> dict[str, torch.Tensor]:
-        """Tensors for sample indices ``items``; phi ages and image shifts (random translations
-        of up to ``shift_px``, edge-padded) drawn from ``rng``."""
+              shift_px: int = 0, force_scale: tuple[float, float] = (1.0, 1.0)
+              ) -> dict[str, torch.Tensor]:
+        """Tensors for sample indices ``items``; phi ages, image shifts (random translations
+        of up to ``shift_px``, edge-padded) and force-history scales drawn from ``rng``.
+
+        ``force_scale = (lo, hi)``: the measured force and moment history of each sample is
+        multiplied by one log-uniform factor in ``[lo, hi]`` (the targets are not). In a
+        demonstration the measured force equals the reference the expert held, so a network can
+        learn to copy the measured magnitude into its reference; in closed loop that copy has
+        every force as a fixed point and the reference drifts. Scaling keeps the directions and
+        the contact events and makes the magnitude something to infer from the task."""
         items = np.asarray(items)
         eps = self.ep_index[items]
         rows = self.row_index[items]
@@ -465,9 +481,14 @@ class LocalDataset:
         ages = rng.uniform(0.0, self.phi_max_age, len(items))
         g = lambda name: np.stack([getattr(self.episodes[e], name)[r]  # noqa: E731
                                    for e, r in zip(eps, rows, strict=True)])
+        proprio = g("proprio")
+        lo, hi = force_scale
+        if (lo, hi) != (1.0, 1.0):
+            k = np.exp(rng.uniform(np.log(lo), np.log(hi), len(items))).astype(np.float32)
+            proprio[..., FORCE_COLUMNS] *= k[:, None, None]
         return {
             "image": torch.from_numpy(imgs),
-            "proprio": torch.from_numpy(g("proprio")),
+            "proprio": torch.from_numpy(proprio),
             "phi": torch.from_numpy(self.phi(items, ages)),
             "actions": torch.from_numpy(g("actions")),
             "frame_R": torch.from_numpy(g("frame_R")),
@@ -522,7 +543,8 @@ def compute_stats(ds: LocalDataset, seed: int = 0) -> dict[str, tuple[np.ndarray
     """Normalisation statistics ``{name: (mean, std)}`` of a (training) dataset: ``proprio`` per
     feature, ``phi`` per value (ages drawn as in training), ``action`` per step and value,
     ``wrench`` per axis over the force-controlled rows (0 / 1 on an axis never force-controlled).
-    Standard deviations are floored (1e-3; 0.1 N or N*m for the wrench)."""
+    Standard deviations are floored: inputs at :data:`PROPRIO_STD_FLOOR` / :data:`PHI_STD_FLOOR`,
+    actions at 1e-3, the wrench at 0.1 N or N*m."""
     pro = np.concatenate([e.proprio for e in ds.episodes])
     act = np.concatenate([e.actions for e in ds.episodes])
     n = len(ds)
@@ -536,6 +558,8 @@ def compute_stats(ds: LocalDataset, seed: int = 0) -> dict[str, tuple[np.ndarray
         if col.size >= 2:
             w_mean[k] = col.mean()
             w_std[k] = max(col.std(), _WRENCH_STD_FLOOR)
-    return {"proprio": _mean_std(pro, (0, 1), _STD_FLOOR), "phi": _mean_std(phi, 0, _STD_FLOOR),
+    p_mean, p_std = _mean_std(pro, (0, 1), _STD_FLOOR)
+    phi_mean, phi_std = _mean_std(phi, 0, PHI_STD_FLOOR)
+    return {"proprio": (p_mean, np.maximum(p_std, PROPRIO_STD_FLOOR)), "phi": (phi_mean, phi_std),
             "action": _mean_std(act, 0, _STD_FLOOR), "wrench": (w_mean, w_std)}
 

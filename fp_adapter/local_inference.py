@@ -160,7 +160,7 @@ class LocalForcePolicy:
         if self._z_vis is None or key != self._key:
             img = torch.from_numpy(prepare_image(rgb, self.cfg.image_size))[None]
             phi_t = torch.from_numpy(phi)[None]
-            self._z_vis = self._vision(self.net.image_input(img), self.net.norm("phi", phi_t))
+            self._z_vis = self._vision(self.net.image_input(img), self.net.norm_input("phi", phi_t))
             self._key = key
             self.vision_updates += 1
         return self._z_vis

@@ -55,6 +55,7 @@ __all__ = [
 ]
 
 STRUCT_DIM = 21  # rot6d 6 + position 3 + wrench 6 + mask logits 6
+INPUT_CLIP = 6.0  # standard deviations
 STAT_NAMES = ("proprio", "phi", "action", "wrench")  # normalisation buffers "<name>_mean/_std"
 FRAME_POS_SCALE = 0.01  # m: the frame position output is in cm
 
@@ -387,6 +388,11 @@ class LocalPolicyNet(nn.Module):
     def norm(self, name: str, x: torch.Tensor) -> torch.Tensor:
         return (x - getattr(self, f"{name}_mean")) / getattr(self, f"{name}_std")
 
+    def norm_input(self, name: str, x: torch.Tensor) -> torch.Tensor:
+        """:meth:`norm` clipped to +-:data:`INPUT_CLIP` standard deviations: an input far outside
+        the demonstrations saturates instead of driving the network anywhere."""
+        return self.norm(name, x).clamp(-INPUT_CLIP, INPUT_CLIP)
+
     def denorm(self, name: str, x: torch.Tensor) -> torch.Tensor:
         return x * getattr(self, f"{name}_std") + getattr(self, f"{name}_mean")
 
@@ -399,13 +405,13 @@ class LocalPolicyNet(nn.Module):
     def encode_vision(self, image: torch.Tensor, phi: torch.Tensor) -> torch.Tensor:
         """``z_vis`` (B, embed) from uint8 images (B, 3, H, W) and raw ``phi`` (B, phi_dim); the
         part a real-time caller recomputes only when a new frame (or a new phi) arrives."""
-        return self.vision(self.image_input(image), self.norm("phi", phi))
+        return self.vision(self.image_input(image), self.norm_input("phi", phi))
 
     def fuse(self, z_vis: torch.Tensor, proprio: torch.Tensor,
              phi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(z_fused, gates)`` from ``z_vis`` and raw history (B, T_o, P) and phi."""
-        phi_n = self.norm("phi", phi)
-        z_prop = self.proprio(self.norm("proprio", proprio), phi_n)
+        phi_n = self.norm_input("phi", phi)
+        z_prop = self.proprio(self.norm_input("proprio", proprio), phi_n)
         return self.fusion(z_vis, z_prop, phi_n)
 
     def forward(self, image: torch.Tensor, proprio: torch.Tensor,

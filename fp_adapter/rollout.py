@@ -10,10 +10,16 @@ controller, advance the simulation one tick. Stage flags are evaluated at 50 Hz.
 the task's duration (or ``max_duration_s``), ``tail_s`` after success, or when the controller
 latches a fault.
 
-**Method.** The local force policy is not integrated yet (its issue has not landed): the method is
-``"global+scheduler"``: the global policy alone through the dual-policy scheduler (DTW alignment,
-acceleration-continuous planning) and the hybrid controller, position control only. Results say
-so in ``note``.
+**Methods** (``RolloutConfig.method``, :data:`METHODS`):
+
+* ``"global"``: the global policy alone, executed the conventional way: blocking inference, each
+  chunk played from its start, linear interpolation (the paper's vision-only baselines);
+* ``"global+scheduler"``: the global policy alone through the dual-policy scheduler (DTW
+  alignment, acceleration-continuous planning), position control only;
+* ``"force-policy"``: the global policy and the local force policy
+  (:class:`~fp_adapter.local_inference.LocalForcePolicy`, 50 Hz) through the scheduler and its
+  router: the local policy takes authority when its predicted mask engages force axes and
+  the hybrid controller regulates the reference wrench on them.
 
 Result keys (:func:`summarize`, shared with the evaluation command): ``task``, ``backend``,
 ``method``, ``policy``, ``privileged``, ``trials``, ``seed``, ``stages`` (accumulated stage-wise
@@ -23,7 +29,9 @@ metrics averaged over trials (push-and-flip: ``pushed_distance_cm``, ``max_tilt_
 ``max_contact_force_n`` (largest F/T force norm over all trials, N), ``faults`` (controller fault
 latches + rejected commands, summed), ``scheduler_faults`` (inference errors, rejected chunks,
 deadline misses, summed), ``inference_s_mean``, ``latency``, ``sim_s``, ``wall_s``, ``per_trial``
-and ``note``.
+and ``note``; with a local policy also ``local_authority_fraction`` (share of the 50 Hz steps
+under local authority) and ``local`` (its call / clip counts). ``trace=True`` keeps a 50 Hz trace
+per trial (``t``, ``wrench``, ``tcp_pose``, ``authority``) under the key ``trace`` of each trial.
 """
 
 from __future__ import annotations
@@ -31,7 +39,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -42,7 +50,8 @@ from fp_adapter.scheduler import Observation, Scheduler, SchedulerConfig, Simula
 
 __all__ = [
     "METHOD",
-    "LOCAL_NOT_INTEGRATED",
+    "METHODS",
+    "scheduler_config",
     "TASK_ALIASES",
     "RolloutConfig",
     "PrivilegedFeed",
@@ -54,9 +63,16 @@ __all__ = [
     "summarize",
 ]
 
-METHOD = "global+scheduler"
-LOCAL_NOT_INTEGRATED = ("the local force policy is not integrated yet: the global policy runs "
-                        "through the scheduler and the hybrid controller alone (position control)")
+METHOD = "global+scheduler"  # the default
+METHODS = ("global", "global+scheduler", "force-policy")
+METHOD_NOTES = {
+    "global": "global policy alone, sequential execution (blocking inference, linear "
+              "interpolation), position control",
+    "global+scheduler": "global policy alone through the dual-policy scheduler (DTW alignment, "
+                        "acceleration-continuous planning), position control",
+    "force-policy": "global policy + local force policy through the scheduler and router, "
+                    "hybrid force-position control on the axes the local mask engages",
+}
 TASK_ALIASES = {"flip": "push-and-flip"}
 _SCHED_FAULT_KEYS = ("inference_errors", "malformed", "nonfinite", "workspace", "infeasible",
                      "deadline_misses", "command_errors")
@@ -84,9 +100,21 @@ class RolloutConfig:
     max_duration_s: float | None = None
     tail_s: float = 0.6
     stop_on_fault: bool = True
-    scheduler: SchedulerConfig = field(default_factory=lambda: SchedulerConfig(dtw_time=1e-3))
+    method: str = METHOD
+    scheduler: SchedulerConfig | None = None
+    local_latency_s: float | None = None
+    variant: str = "default"
+    trace: bool = False
 
     def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise ValueError(f"unknown method {self.method!r}; methods are {', '.join(METHODS)}")
+        if self.scheduler is None:
+            object.__setattr__(self, "scheduler", scheduler_config(self.method))
+        if self.local_latency_s is not None and not (math.isfinite(self.local_latency_s)
+                                                     and self.local_latency_s >= 0):
+            raise ValueError(f"local_latency_s must be finite and >= 0 s, got "
+                             f"{self.local_latency_s}")
         if self.trials < 1:
             raise ValueError(f"trials must be >= 1, got {self.trials}")
         if self.latency_s is not None and not (math.isfinite(self.latency_s)
@@ -94,6 +122,15 @@ class RolloutConfig:
             raise ValueError(f"latency_s must be finite and >= 0 s, got {self.latency_s}")
         if self.max_duration_s is not None and not self.max_duration_s > 0:
             raise ValueError(f"max_duration_s must be > 0 s, got {self.max_duration_s}")
+
+
+def scheduler_config(method: str) -> SchedulerConfig:
+    """The execution layer of ``method``: ``global`` plays whole chunks after blocking inference
+    with linear interpolation; the others use the scheduler's defaults (DTW, ruckig). The DTW
+    time is fixed at 1 ms so that simulated runs are reproducible."""
+    if method == "global":
+        return SchedulerConfig(mode="sequential", interpolation="linear", dtw_time=1e-3)
+    return SchedulerConfig(dtw_time=1e-3)
 
 
 class PrivilegedFeed:
@@ -122,9 +159,10 @@ def resolve_task(name: str, pm=None) -> str:
 
 
 def make_env(task: str, backend: str, image_size: int = 128,
-             cameras: tuple[str, ...] | None = None, pm=None):
-    """A (not yet reset) ``TaskEnv`` for the registered ``task`` on the registered ``backend``,
-    rendering ``default_cameras(image_size)`` (only those named in ``cameras`` when given)."""
+             cameras: tuple[str, ...] | None = None, pm=None, variant: str = "default"):
+    """A (not yet reset) ``TaskEnv`` for the registered ``task`` (object ``variant``) on the
+    registered ``backend``, rendering ``default_cameras(image_size)`` (only those named in
+    ``cameras`` when given)."""
     from fp_adapter.plugin_manager import make_from_registry, registrations
     from sims.env import TaskEnv, default_cameras
 
@@ -136,6 +174,8 @@ def make_env(task: str, backend: str, image_size: int = 128,
                              f"{[c.name for c in cams]}")
         cams = tuple(c for c in cams if c.name in cameras)
     task_obj = make_from_registry("tasks", resolve_task(task, pm), pm)
+    if variant != "default":
+        task_obj.set_variant(variant)
     backends = registrations("backends", pm)
     if backend not in backends:
         raise ValueError(f"unknown backend {backend!r}; backends are {', '.join(sorted(backends))}")
@@ -170,19 +210,50 @@ class _Timed:
             self.durations.append(time.perf_counter() - t0)
 
 
+class _Trace:
+    """50 Hz samples of a trial: time (s), measured wrench (6,) (robot on environment, about the
+    TCP, world axes), TCP pose (7,) and the authority (1: local) of the execution step."""
+
+    def __init__(self, every: int) -> None:
+        self.every = max(int(every), 1)
+        self.rows: list[tuple] = []
+
+    def add(self, k: int, t: float, tcp_pose: np.ndarray, wrench: np.ndarray, local: bool) -> None:
+        if k % self.every == 0:
+            self.rows.append((t, wrench.copy(), tcp_pose.copy(), local))
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        if not self.rows:
+            return {"t": np.zeros(0), "wrench": np.zeros((0, 6)), "tcp_pose": np.zeros((0, 7)),
+                    "authority": np.zeros(0, np.int8)}
+        t, w, p, a = zip(*self.rows, strict=True)
+        return {"t": np.array(t), "wrench": np.stack(w), "tcp_pose": np.stack(p),
+                "authority": np.array(a, dtype=np.int8)}
+
+
 def run_trial(policy: Any, env: Any, seed: int, config: RolloutConfig,
-              feed: PrivilegedFeed | None = None) -> dict:
-    """One episode of ``policy`` (a scheduler ``GlobalPolicy``) in ``env`` (reset here with
-    ``seed``); returns the trial's figures (see the module docstring)."""
+              feed: PrivilegedFeed | None = None, local: Any = None,
+              on_step: Callable[[Any, Any, Any], None] | None = None) -> dict:
+    """One episode of ``policy`` (a scheduler ``GlobalPolicy``) with the optional ``local``
+    policy (a scheduler ``LocalPolicy``, method ``force-policy``) in ``env`` (reset here with
+    ``seed``); returns the trial's figures (see the module docstring). ``on_step(env, reading,
+    scheduled_command)`` is called at every 50 Hz execution step (video capture, probes)."""
+    if (local is None) != (config.method != "force-policy"):
+        raise ValueError(f"method {config.method!r} "
+                         + ("needs a local force policy" if local is None
+                            else "runs the global policy alone: no local policy expected"))
     wall0 = time.perf_counter()
     env.reset(seed=seed)
     robot = SimRobot(env)
     if feed is not None:
         feed.robot = robot
     timed = _Timed(policy)
-    sched = Scheduler(timed, config=config.scheduler, obs_fn=lambda t: robot.observation())
-    lat = config.latency_s
-    runner = SimulatedRunner(sched, global_latency=None if lat is None else (lambda i: lat))
+    c = config.scheduler
+    sched = Scheduler(timed, local_policy=local, config=c,
+                      obs_fn=lambda t: robot.observation())
+    lat, llat = config.latency_s, config.local_latency_s
+    runner = SimulatedRunner(sched, global_latency=None if lat is None else (lambda i: lat),
+                             local_latency=None if llat is None else (lambda i: llat))
     runner.reset()
     t_end = env.task.duration_s if config.max_duration_s is None else min(
         env.task.duration_s, config.max_duration_s)
@@ -191,10 +262,22 @@ def run_trial(policy: Any, env: Any, seed: int, config: RolloutConfig,
     rejections = 0
     messages: list[str] = []
     fault = None
+    per_exec = int(round(c.dt_exec / c.dt_control))
+    trace = _Trace(per_exec) if config.trace else None
+    local_steps = steps = 0
+    k = 0
     try:
         while True:
             r = robot.read()
             out = sched.tick(r.t, r.tcp_pose, r.tcp_twist, r.wrench)
+            if k % per_exec == 0:
+                steps += 1
+                local_steps += out.authority == "local"
+                if on_step is not None:
+                    on_step(env, r, out)
+            if trace is not None:
+                trace.add(k, r.t, r.tcp_pose, r.wrench, out.authority == "local")
+            k += 1
             runner.poll(r.t)
             try:
                 robot.send(out.command)
@@ -231,6 +314,16 @@ def run_trial(policy: Any, env: Any, seed: int, config: RolloutConfig,
         "inference_calls": len(timed.durations),
         "inference_s_mean": round(float(np.mean(timed.durations)), 5) if timed.durations else None,
     }
+    window = getattr(env, "disturbance_window", None)
+    if getattr(env, "disturbance", None) is not None:
+        res["disturbance_window"] = None if window is None else [round(float(x), 3)
+                                                                 for x in window]
+    if local is not None:
+        res["local_authority_fraction"] = round(local_steps / max(steps, 1), 4)
+        res["local"] = {key: int(getattr(local, key)) for key in
+                        ("calls", "vision_updates", "wrench_clips") if hasattr(local, key)}
+    if trace is not None:
+        res["trace"] = trace.arrays()
     return res
 
 
@@ -239,17 +332,19 @@ def summarize(trials: list[dict], config: RolloutConfig, policy: str = "",
     """The result object of a set of trials (keys in the module docstring)."""
     names = stage_names or tuple(trials[0]["stages"])
     stages = {n: round(float(np.mean([tr["stages"][n] for tr in trials])), 4) for n in names}
-    metric_keys = [k for k, v in trials[0].items()
-                   if k not in ("seed", "sim_s", "wall_s", "max_contact_force_n",
-                                "command_rejections", "inference_calls", "inference_s_mean")
-                   and isinstance(v, (int, float)) and not isinstance(v, bool)]
+    skip = ("seed", "sim_s", "wall_s", "max_contact_force_n", "command_rejections",
+            "inference_calls", "inference_s_mean", "local_authority_fraction")
+    metric_keys = list(dict.fromkeys(
+        k for tr in trials for k, v in tr.items()
+        if k not in skip and isinstance(v, (int, float)) and not isinstance(v, bool)))
     sched_faults = {k: int(sum(tr["scheduler"].get(k, 0) for tr in trials))
                     for k in _SCHED_FAULT_KEYS}
     lat = [tr["inference_s_mean"] for tr in trials if tr["inference_s_mean"] is not None]
     out = {
         "task": config.task,
         "backend": config.backend,
-        "method": METHOD,
+        "method": config.method,
+        "variant": config.variant,
         "policy": policy,
         "privileged": bool(privileged),
         "trials": len(trials),
@@ -258,8 +353,8 @@ def summarize(trials: list[dict], config: RolloutConfig, policy: str = "",
         "final": stages[names[-1]] if names else None,
         "success_rate": round(float(np.mean([tr["success"] for tr in trials])), 4),
     }
-    for k in metric_keys:
-        out[k] = round(float(np.mean([tr[k] for tr in trials])), 3)
+    for k in metric_keys:  # a metric some trials lack (e.g. never scraped) averages the others
+        out[k] = round(float(np.mean([tr[k] for tr in trials if k in tr])), 3)
     out.update({
         "max_contact_force_n": round(max(tr["max_contact_force_n"] for tr in trials), 3),
         "faults": int(sum((tr["controller_fault"] is not None) + tr["command_rejections"]
@@ -270,24 +365,31 @@ def summarize(trials: list[dict], config: RolloutConfig, policy: str = "",
         "sim_s": round(sum(tr["sim_s"] for tr in trials), 3),
         "wall_s": round(sum(tr["wall_s"] for tr in trials), 3),
         "per_trial": trials,
-        "note": LOCAL_NOT_INTEGRATED,
+        "note": METHOD_NOTES[config.method],
     })
+    if "local_authority_fraction" in trials[0]:
+        out["local_authority_fraction"] = round(float(np.mean(
+            [tr["local_authority_fraction"] for tr in trials])), 4)
+        out["local_wrench_clips"] = int(sum(tr["local"].get("wrench_clips", 0) for tr in trials))
     return out
 
 
 def evaluate(policy: Any, config: RolloutConfig, env: Any = None, feed: PrivilegedFeed | None = None,
              policy_name: str = "", privileged: bool = False,
-             on_trial: Callable[[int, dict], None] | None = None, pm=None) -> dict:
-    """Run ``config.trials`` trials of ``policy`` and :func:`summarize` them. ``env``: a
-    ``TaskEnv`` to reuse (closed by the caller), else one is made (and closed here);
-    ``on_trial(k, result)`` is called after each trial."""
+             on_trial: Callable[[int, dict], None] | None = None, pm=None,
+             local: Any = None) -> dict:
+    """Run ``config.trials`` trials of ``policy`` (with the ``local`` policy for method
+    ``force-policy``) and :func:`summarize` them. ``env``: a ``TaskEnv`` to reuse (closed by the
+    caller), else one is made (and closed here); ``on_trial(k, result)`` is called after each
+    trial."""
     own = env is None
     if own:
-        env = make_env(config.task, config.backend, config.image_size, config.cameras, pm)
+        env = make_env(config.task, config.backend, config.image_size, config.cameras, pm,
+                       config.variant)
     try:
         results = []
         for k in range(config.trials):
-            res = run_trial(policy, env, config.seed + k, config, feed)
+            res = run_trial(policy, env, config.seed + k, config, feed, local)
             results.append(res)
             if on_trial is not None:
                 on_trial(k, res)

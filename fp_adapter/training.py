@@ -77,7 +77,9 @@ class TrainConfig:
     process), ``lr`` (AdamW peak, cosine to 0), ``weight_decay``, ``val_fraction`` (episodes held
     out), ``seed``, ``threads`` (CPU intra-op threads), ``device`` (``auto`` | ``cpu`` |
     ``cuda``), ``label_method``, ``camera`` (wrist), ``phi_max_age`` (s), ``image_shift`` (px),
-    ``grad_clip`` (max gradient norm; 0 = off), ``eval_batch_size``, ``loss`` weights."""
+    ``grad_clip`` (max gradient norm; 0 = off), ``eval_batch_size``, ``loss`` weights,
+    ``force_scale`` (log-uniform range of the per-sample factor on the force history:
+    :meth:`~fp_adapter.local_dataset.LocalDataset.batch`)."""
 
     epochs: int = 10
     batch_size: int = 64
@@ -91,6 +93,7 @@ class TrainConfig:
     camera: str = "wrist"
     phi_max_age: float = 0.5
     image_shift: int = 4
+    force_scale: tuple[float, float] = (0.5, 2.0)
     grad_clip: float = 1.0
     eval_batch_size: int = 256
     loss: LossWeights = field(default_factory=LossWeights)
@@ -102,6 +105,10 @@ class TrainConfig:
                 raise ValueError(f"{name} must be an int >= 1, got {v!r}")
         if not self.lr > 0 or self.weight_decay < 0 or self.grad_clip < 0:
             raise ValueError("lr must be > 0, weight_decay and grad_clip >= 0")
+        lo, hi = self.force_scale
+        if not 0 < lo <= hi:
+            raise ValueError(f"force_scale must be (lo, hi) with 0 < lo <= hi, got "
+                             f"{self.force_scale!r}")
         if self.device not in ("auto", "cpu", "cuda"):
             raise ValueError(f"device must be auto, cpu or cuda, got {self.device!r}")
 
@@ -309,6 +316,19 @@ def _check_fresh(out: Path, resume: bool) -> None:
                          f"it, or choose another output directory")
 
 
+def _demo_origin(paths: list[Path]) -> dict[str, str]:
+    """``demo_task`` / ``demo_backend``: the task and simulator of the training episodes (one
+    value each, or the sorted values joined with ``+``)."""
+    import h5py
+
+    seen: dict[str, set[str]] = {"task": set(), "backend": set()}
+    for p in paths:
+        with h5py.File(p, "r") as f:
+            for key in seen:
+                seen[key].add(str(f.attrs.get(key, "unknown")))
+    return {f"demo_{k}": "+".join(sorted(v)) for k, v in seen.items()}
+
+
 def train(data_dir: str | os.PathLike, out_dir: str | os.PathLike,
           cfg: TrainConfig = TrainConfig(), model_cfg: LocalPolicyConfig | None = None,
           resume: bool = False, progress: bool = True, phi_source: PhiSource | None = None,
@@ -388,7 +408,8 @@ def train(data_dir: str | os.PathLike, out_dir: str | os.PathLike,
     summary_base = {
         "settings": cfg.to_dict(), "world_size": world,
         "split": {"train": [p.name for p in train_paths], "val": [p.name for p in val_paths]},
-        "data_dir": str(Path(data_dir).resolve()), "train_samples": len(train_ds),
+        "data_dir": str(Path(data_dir).resolve()), **_demo_origin(train_paths),
+        "train_samples": len(train_ds),
         "val_samples": 0 if val_ds is None else len(val_ds)}
     val_metrics: dict[str, Any] = {}
     for epoch in range(start_epoch, cfg.epochs):
@@ -406,7 +427,8 @@ def train(data_dir: str | os.PathLike, out_dir: str | os.PathLike,
         for s in bar:
             idx = items[s:s + cfg.batch_size]
             batch = {k: v.to(device, non_blocking=True)
-                     for k, v in train_ds.batch(idx, rng, cfg.image_shift).items()}
+                     for k, v in train_ds.batch(idx, rng, cfg.image_shift,
+                                                   cfg.force_scale).items()}
             lr = _cosine(step, total_steps, cfg.lr)
             for g in opt.param_groups:
                 g["lr"] = lr

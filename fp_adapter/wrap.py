@@ -7,14 +7,16 @@ load_plugin_file`); find its policy (:func:`fp_adapter.global_policy.find_candid
 error listing them, unless ``policy`` names one); build it with a
 :class:`~fp_adapter.global_policy.PolicyContext`; reset the task and validate the policy on the
 first observation (``deadline_s`` for the first inference; chunk shape, finite values, increasing
-time stamps, workspace); then :func:`fp_adapter.rollout.evaluate`. The simulator is closed on
-every path, errors included.
+time stamps, workspace); with ``local`` (a local-policy checkpoint) load it
+(:func:`load_local`) and run the method ``force-policy``, else the method ``method``; then
+:func:`fp_adapter.rollout.evaluate`. The simulator is closed on every path, errors included.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import tempfile
 from dataclasses import dataclass, field
@@ -36,7 +38,7 @@ from fp_adapter.plugin_manager import (
     registrations,
 )
 from fp_adapter.rollout import (
-    LOCAL_NOT_INTEGRATED,
+    METHODS,
     PrivilegedFeed,
     RolloutConfig,
     evaluate,
@@ -45,7 +47,8 @@ from fp_adapter.rollout import (
     resolve_task,
 )
 
-__all__ = ["WrapRequest", "wrap", "find_policy", "save_plugin_package", "parse_options"]
+__all__ = ["WrapRequest", "wrap", "find_policy", "load_local", "local_summary", "pair_phi",
+           "policy_cameras", "policy_image_size", "save_plugin_package", "parse_options"]
 
 
 @dataclass(frozen=True)
@@ -57,6 +60,7 @@ class WrapRequest:
     task: str = "push-and-flip"
     backend: str = "pybullet"
     local: str | None = None
+    method: str | None = None
     trials: int = 1
     seed: int = 0
     latency_s: float | None = None
@@ -65,6 +69,34 @@ class WrapRequest:
     image_size: int | None = None
     max_seconds: float | None = None
     save_plugin: str | None = None
+    local_latency_s: float | None = None
+    variant: str = "default"
+    trace: bool = False
+
+    def resolved_method(self) -> str:
+        """``method``, defaulting to ``force-policy`` with a local checkpoint and
+        ``global+scheduler`` without; a mismatch is a ``ValueError``."""
+        method = self.method or ("force-policy" if self.local else "global+scheduler")
+        if method not in METHODS:
+            raise ValueError(f"unknown method {method!r}; methods are {', '.join(METHODS)}")
+        if (method == "force-policy") != (self.local is not None):
+            raise ValueError("method force-policy needs --local CKPT (a local force policy "
+                             "checkpoint)" if method == "force-policy" else
+                             f"--local is only used by method force-policy, not {method!r}")
+        return method
+
+
+def load_local(path: str, threads: int | None = 1):
+    """The local force policy of the checkpoint directory ``path``
+    (:class:`~fp_adapter.local_inference.LocalForcePolicy`, ``threads`` intra-op threads: one
+    keeps its latency flat when other processes share the cores) and the checkpoint's
+    config."""
+    from fp_adapter.local_checkpoint import load_checkpoint
+    from fp_adapter.local_inference import LocalForcePolicy
+
+    net, cfg = load_checkpoint(path)
+    camera = str(cfg["features"].get("camera", "wrist"))
+    return LocalForcePolicy(net, camera=camera, threads=threads), cfg
 
 
 def parse_options(pairs: tuple[str, ...] | list[str]) -> dict[str, str]:
@@ -95,7 +127,7 @@ def find_policy(file: str | None, policy: str | None, pm) -> tuple[Candidate, An
     return hook_candidate(regs[policy]), None, None
 
 
-def _cameras(adapter, source: str, label: str) -> tuple[str, ...] | None:
+def policy_cameras(adapter, source: str, label: str) -> tuple[str, ...] | None:
     cams = adapter.cameras
     if cams is None:
         return None
@@ -105,7 +137,7 @@ def _cameras(adapter, source: str, label: str) -> tuple[str, ...] | None:
     return tuple(cams)
 
 
-def _image_size(req: WrapRequest, adapter, source: str, label: str) -> int:
+def policy_image_size(req: WrapRequest, adapter, source: str, label: str) -> int:
     if req.image_size is not None:
         return int(req.image_size)
     size = adapter.image_size
@@ -120,9 +152,7 @@ def _image_size(req: WrapRequest, adapter, source: str, label: str) -> int:
 def wrap(req: WrapRequest, on_trial=None) -> dict:
     """Run ``fp-adapter wrap`` (module docstring); returns the result object (the rollout's keys
     plus ``plugin``, ``validation``), or with ``save_plugin`` the written package."""
-    if req.local is not None:
-        raise ValueError(f"--local {req.local}: {LOCAL_NOT_INTEGRATED}; run without --local "
-                         f"(method global+scheduler)")
+    method = req.resolved_method()
     if req.save_plugin is not None and req.file is None:
         raise ValueError("--save-plugin needs a policy FILE to package")
     pm = make_plugin_manager()
@@ -136,12 +166,19 @@ def wrap(req: WrapRequest, on_trial=None) -> dict:
     plugin_path = Path(info.path) if info is not None and info.path else None
     ctx = PolicyContext(task, req.backend, dict(req.options), feed, plugin_path, req.seed)
     adapter = cand.build(ctx)
-    cameras = _cameras(adapter, cand.source, cand.label)
-    size = _image_size(req, adapter, cand.source, cand.label)
+    cameras = policy_cameras(adapter, cand.source, cand.label)
+    size = policy_image_size(req, adapter, cand.source, cand.label)
+    local, local_cfg = (None, None) if req.local is None else load_local(req.local)
+    if local_cfg is not None:
+        pair_phi(adapter, local_cfg)
+    if local is not None and cameras is not None and local.camera not in cameras:
+        cameras = (*cameras, local.camera)
     cfg = RolloutConfig(task=task, backend=req.backend, trials=req.trials, seed=req.seed,
                         latency_s=req.latency_s, image_size=size, cameras=cameras,
-                        max_duration_s=req.max_seconds)
-    env = make_env(task, req.backend, size, cameras, pm)
+                        max_duration_s=req.max_seconds, method=method,
+                        local_latency_s=req.local_latency_s, variant=req.variant,
+                        trace=req.trace)
+    env = make_env(task, req.backend, size, cameras, pm, req.variant)
     try:
         env.reset(seed=req.seed)
         from fp_adapter.robot_interface import SimRobot
@@ -157,12 +194,45 @@ def wrap(req: WrapRequest, on_trial=None) -> dict:
             return {"plugin": cand.source, "policy": cand.name, "validation": report,
                     "package": str(out), "install": f"pip install {out}"}
         res = evaluate(adapter, cfg, env=env, feed=feed, policy_name=cand.name,
-                       privileged=cand.privileged, on_trial=on_trial, pm=pm)
+                       privileged=cand.privileged, on_trial=on_trial, pm=pm, local=local)
     finally:
         env.close()
     res["plugin"] = cand.source
     res["validation"] = report
+    if local_cfg is not None:
+        res.update(local_summary(req.local, local_cfg))
     return res
+
+
+def pair_phi(adapter: Any, local_cfg: dict) -> None:
+    """Give the local policy the phi it was trained on: a checkpoint trained on derived phi
+    (``phi.source == "derived"``) gets :func:`~fp_adapter.global_policy.derive_phi` of every
+    global chunk, whatever phi the global policy has of its own; one trained on a frozen
+    policy's phi gets that policy's (the local policy checks the dimension)."""
+    if local_cfg.get("phi", {}).get("source") == "derived":
+        adapter.always_derive_phi = True
+
+
+def local_summary(path: str, cfg: dict) -> dict:
+    """What a result records of the local checkpoint at ``path``: its path, the label method it
+    learned from, the backend of its training demos (when the checkpoint says) and its phi source
+    (``derived``, or the label of the frozen global policy whose phi it was trained on)."""
+    training = cfg.get("training", {})
+    phi = cfg.get("phi", {})
+    return {"local": str(path),
+            "local_labels": cfg.get("features", {}).get("label_method"),
+            "local_train_backend": training.get("demo_backend"),
+            "local_phi": _phi_name(phi)}
+
+
+def _phi_name(phi: dict) -> str | None:
+    """``derived``, or the name of the frozen policy whose phi a checkpoint learned from (its
+    config records the candidate's label, e.g. ``"...: vision-global (... policy 'x')"``)."""
+    label = phi.get("policy")
+    if not label:
+        return phi.get("source")
+    m = re.search(r"policy '([^']+)'", str(label))
+    return m.group(1) if m else Path(str(label).split(":")[0]).stem
 
 
 # -- packaging ----------------------------------------------------------------------------------

@@ -22,6 +22,20 @@ Plans (lengths in m, world frame):
   when the noise is kind, and ``plug_in`` cannot (beyond the jamming, position control with the
   default impedance cannot build the latch's 65-80 N: the motion wrench is capped at the 50 N
   max contact wrench).
+* **scrape-easy**, **scrape-hard**: the face from the surface's perceived pose, the sticker's start
+  edge and scraping direction ``s`` from the sticker's perceived pose (put on that face). Approach
+  at 12 cm/s to 5 cm above the face, 1.5 cm before the start edge, the blade held as the demos
+  hold it (edge first, tilted 20 deg toward ``s``, its width across ``s``); within 1.5 cm the
+  plan commits to that inference's estimate and follows it open loop: down at 6 cm/s to 6 mm
+  above the face, touch down at 1 cm/s to ``press_mm`` below the perceived face (the blade's
+  lowest edge; the Cartesian impedance turns it into ~5 N/mm of normal force), 0.5 s on the spot,
+  the stroke along ``s`` at 2 cm/s to 1.25 cm past the end edge, lift 4 cm along the normal at
+  8 cm/s, retreat to 10 cm. No retry stroke. What matters is the perceived face height (3 mm of
+  noise against a 3 mm press): scrape-easy (2-3 N releases a cell) succeeds unless the face is
+  perceived ~2.5 mm or more too high (then the blade never touches): 16 of 20 seeds with
+  ``--latency 0.1``, at peak normal forces of 5-39 N (the demos keep 9-14 N); scrape-hard (glue
+  lets go at 33-37 N, held) fails with no cell off unless the face is perceived ~4 mm or more
+  too low (0 of 10 seeds with ``--latency 0.1``): position control cannot hold a force.
 
 Options (``fp-adapter wrap plugins/scripted_global.py --option key=value``): ``noise_mm``,
 ``noise_deg``, ``perception_latency_s``, ``press_mm``, ``flip_deg_s``.
@@ -34,12 +48,13 @@ import math
 import numpy as np
 
 from fp_adapter.hookspecs import hookimpl
-from fp_adapter.spatial import axis_angle_to_matrix, matrix_to_quat, quat_to_matrix
+from fp_adapter.spatial import axis_angle_to_matrix, matrix_to_quat, pose7_from, quat_to_matrix
 
 __version__ = "0.1.0"
 
 DOWN = np.diag([1.0, -1.0, -1.0])  # tool z down, tool x along world x
 PUSHER_HALF_THICKNESS = 0.006  # m, the pusher blade in front of the TCP along tool x
+SCRAPER_HALF_THICKNESS = 0.004  # m, the scraper blade about the TCP along tool x
 
 
 def _float(options, key: str, default: float) -> float:
@@ -194,7 +209,103 @@ class _PlugPlan:
         return _along(tcp, route, times), R_plug
 
 
-PLANS = {"push-and-flip": _FlipPlan, "plug": _PlugPlan}
+class _ScrapePlan:
+    """Position-only scraping stroke (module docstring).
+
+    While approaching it re-perceives the face and the sticker at every inference; once the TCP is
+    within 1.5 cm of the point above the stroke's start it commits to that inference's estimate and
+    follows a timed trajectory (knots ``self.knots``: times in s from the commit, positions):
+    descend, touch down, dwell, stroke, lift, retreat. Faces: ``n`` outward normal, ``s`` scraping
+    direction in the face, ``start`` the sticker's start edge on the face (all perceived)."""
+
+    TILT = math.radians(20.0)  # blade tilt toward s (the demos: 15-28 deg), handle trailing
+    PRE, POST = 0.015, 0.0125  # m, stroke from before the start edge to past the end edge
+    ABOVE = 0.05  # m, along n above the touch-down point
+    COMMIT = 0.015  # m from the point above: commit to the estimate (> the re-perception jitter)
+    SLOW_FROM = 0.006  # m, along n above the face: from here on the touch-down speed
+    SPEEDS = {"approach": 0.12, "descend": 0.06, "touch": 0.01, "stroke": 0.02, "lift": 0.08,
+              "retreat": 0.1}  # m/s, the demos' (the stroke: their mean, min-jerk peak 2.2-3.5)
+    DWELL_S = 0.5  # s, on the surface before the stroke (the demos' force ramp and pause)
+    LIFT, RETREAT = 0.04, 0.10  # m along n above the face
+
+    def __init__(self, params: dict, press_m: float, flip_rad_s: float) -> None:
+        self.press = press_m
+        self.half_thickness = float(params["surface_half"][2])  # the fixture's known slab
+        self.phase = "approach"
+        self.now = 0.0  # s, episode time of the current inference (set by the policy)
+        self.t0 = None
+        self.knots = None
+        self.phases = None
+        self.R_blade = None
+
+    def perceive(self, priv: dict, per: _Perception) -> tuple[np.ndarray, ...]:
+        """Perceived ``(start, s, n, L)``: the face from the surface body's pose, the sticker (its
+        centre, its axis as the frame's x) from its pose, both noisy, the sticker put on the face."""
+        p_surf, R_surf = per.pose(priv["surface"])
+        n = R_surf[:, 2]
+        top = p_surf + self.half_thickness * n
+        L = float(priv["sticker_length"])
+        s_true = np.asarray(priv["scrape_dir"], float)
+        c_true = np.asarray(priv["start_edge"], float) + 0.5 * L * s_true
+        R_st = np.column_stack([s_true, priv["across"], priv["normal"]])
+        c, R_c = per.pose(pose7_from(c_true, R_st))
+        s = R_c[:, 0] - float(R_c[:, 0] @ n) * n
+        s /= np.linalg.norm(s)
+        start = c - 0.5 * L * s
+        start = start - float((start - top) @ n) * n
+        return start, s, n, L
+
+    def blade(self, s: np.ndarray, n: np.ndarray) -> np.ndarray:
+        """Tool z into the face tilted ``TILT`` toward ``s``, tool y (the blade's width) across."""
+        z = -math.cos(self.TILT) * n + math.sin(self.TILT) * s
+        x = math.cos(self.TILT) * s + math.sin(self.TILT) * n
+        return np.column_stack([x, np.cross(z, x), z])
+
+    def press_height(self) -> float:
+        """TCP height (m, along n) that puts the blade's lowest edge ``press`` below the face: the
+        tilted blade's trailing edge lies ``SCRAPER_HALF_THICKNESS sin(TILT)`` below the TCP."""
+        return SCRAPER_HALF_THICKNESS * math.sin(self.TILT) - self.press
+
+    def _commit(self, tcp: np.ndarray, start: np.ndarray, s: np.ndarray, n: np.ndarray,
+                L: float) -> None:
+        """The timed trajectory from ``tcp`` (knots at the speeds of ``SPEEDS``)."""
+        def at(u: float, h: float) -> np.ndarray:  # u along s from the start edge, h along n
+            return start + u * s + h * n
+
+        h_p = self.press_height()
+        end = L + self.POST
+        route = [("descend", at(-self.PRE, self.SLOW_FROM)), ("touch", at(-self.PRE, h_p)),
+                 ("press", at(-self.PRE, h_p)), ("stroke", at(end, h_p)),
+                 ("lift", at(end, self.LIFT)), ("retreat", at(end, self.RETREAT))]
+        ts, ps = [0.0], [np.asarray(tcp, float)]
+        for name, p in route:
+            ts.append(ts[-1] + (self.DWELL_S if name == "press"
+                                else float(np.linalg.norm(p - ps[-1])) / self.SPEEDS[name]))
+            ps.append(p)
+        self.phases = [name for name, _ in route]
+        self.knots = (np.array(ts), np.array(ps))
+        self.t0 = self.now
+
+    def __call__(self, tcp: np.ndarray, priv: dict, per: _Perception,
+                 times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if self.t0 is None:
+            start, s, n, L = self.perceive(priv, per)
+            self.R_blade = self.blade(s, n)
+            above = start - self.PRE * s + self.ABOVE * n
+            if np.linalg.norm(tcp - above) >= self.COMMIT:
+                return _along(tcp, [(above, self.SPEEDS["approach"])], times), self.R_blade
+            self._commit(tcp, start, s, n, L)
+        kt, kp = self.knots
+        tau = self.now - self.t0
+        i = int(np.searchsorted(kt, tau, side="right")) - 1
+        self.phase = self.phases[i] if i < len(self.phases) else "done"
+        tk = tau + times
+        pos = np.column_stack([np.interp(tk, kt, kp[:, j]) for j in range(3)])
+        return pos, self.R_blade
+
+
+PLANS = {"push-and-flip": _FlipPlan, "plug": _PlugPlan, "scrape-easy": _ScrapePlan,
+         "scrape-hard": _ScrapePlan}
 
 
 class ScriptedGlobalPolicy:
@@ -239,6 +350,7 @@ class ScriptedGlobalPolicy:
         priv = self.privileged_at(t - self.latency)
         if self.plan is None:
             self.plan = PLANS[self.task](priv["params"], self.press, self.flip_rate)
+        self.plan.now = t  # the plans that follow a timed trajectory read the clock
         tcp = np.asarray(obs["tcp_pose"][:3], float)
         times = self.action_dt * np.arange(1, self.horizon + 1)
         pos, R = self.plan(tcp, priv, self.perception, times)

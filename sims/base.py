@@ -18,12 +18,14 @@ import numpy as np
 from numba import njit
 
 from fp_adapter.spatial import cross3, pose7_from
-from sims.robot import HOME_Q, PROBE, ToolSpec, build_robot_urdf, joint_limits
+from sims.robot import HOME_Q, PROBE, TOOL_LINK, ToolSpec, build_robot_urdf, joint_limits
 
 __all__ = ["Backend", "ObjectSpec", "CameraSpec", "CameraFrame", "RobotState", "BackendConfig",
-           "ft_to_tcp_wrench", "GRAVITY"]
+           "ft_to_tcp_wrench", "GRAVITY", "ROBOT_LINKS"]
 
 GRAVITY = np.array([0.0, 0.0, -9.81])  # m/s^2, world frame
+#: The robot's links, base to tool, as every backend names them (the URDF's link names).
+ROBOT_LINKS: tuple[str, ...] = (*(f"panda_link{i}" for i in range(8)), TOOL_LINK)
 
 
 @dataclass(frozen=True)
@@ -251,9 +253,21 @@ class Backend(ABC):
         in world axes (privileged; for checking the F/T sensor). SAPIEN reports normal impulses
         only, so friction is missing there."""
 
-    @abstractmethod
     def apply_external_force(self, force: np.ndarray, point: np.ndarray) -> None:
-        """Push the tool with ``force`` (N, world) at ``point`` (m, world) during the next step."""
+        """Push the tool with ``force`` (N, world) at ``point`` (m, world) during the next step
+        (:meth:`apply_link_force` on the tool link)."""
+        self.apply_link_force(TOOL_LINK, force, point)
+
+    @abstractmethod
+    def apply_link_force(self, link: str, force: np.ndarray, point: np.ndarray | None = None) -> None:
+        """Apply ``force`` (N, world axes) to robot link ``link`` (one of :data:`ROBOT_LINKS`) at
+        ``point`` (m, world; default the link's centre of mass) during the next physics step only:
+        the engines clear applied forces after each step, so a caller re-applies it every tick.
+        An unknown link or a force/point that is not 3 finite values raises :class:`ValueError`."""
+
+    @abstractmethod
+    def link_com(self, link: str) -> np.ndarray:
+        """Centre of mass (m, world) of robot link ``link`` now (ground truth, from the engine)."""
 
     @abstractmethod
     def render(self, camera: str) -> CameraFrame:
@@ -274,6 +288,27 @@ class Backend(ABC):
             raise ValueError(f"{self.name}: torque {tau.round(3).tolist()} beyond effort limits "
                              f"{self.tau_max.tolist()} N*m")
         return tau
+
+    def check_link(self, link: str) -> None:
+        """Raise :class:`ValueError` naming the links unless ``link`` is one of :data:`ROBOT_LINKS`."""
+        if link not in ROBOT_LINKS:
+            raise ValueError(f"{self.name}: unknown robot link {link!r}; links are {list(ROBOT_LINKS)}")
+
+    def check_link_force(self, link: str, force: np.ndarray,
+                         point: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None]:
+        """Validate the arguments of :meth:`apply_link_force`; returns force and point as float64
+        (3,) arrays (point None stays None)."""
+        self.check_link(link)
+        out = []
+        for label, v in (("force", force), ("point", point)):
+            if v is None:
+                out.append(None)
+                continue
+            a = np.asarray(v, dtype=float).reshape(-1)
+            if a.shape != (3,) or not np.all(np.isfinite(a)):
+                raise ValueError(f"{self.name}: {label} must be 3 finite values, got {v!r}")
+            out.append(a)
+        return out[0], out[1]
 
     def _noisy(self, wrench: np.ndarray) -> np.ndarray:
         sf, sm = self.config.ft_noise

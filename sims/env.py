@@ -20,10 +20,22 @@ A recorder (``fp_adapter.demonstrations.EpisodeWriter``) gets every 1 kHz state,
 ground-truth frame at the control rate, stage events (``"push"``, ``"flip_partial"``, ...) and
 task-phase changes as events named ``"phase:<name>"`` (the phases of the task's
 ``power_source_prior``).
+
+Scripted external push (:class:`Disturbance`, a contact-robustness experiment): give
+``TaskEnv(..., disturbance=d)`` or call ``env.set_disturbance(d)`` (either takes effect at the next
+:meth:`TaskEnv.reset`; ``None`` switches it off). In each episode the force is applied to the named
+arm link on every 1 kHz tick of the window ``[t_on, t_off)``, which starts ``delay_s`` after the
+trigger fires and lasts ``duration_s``; ``env.disturbance_window`` holds ``(t_on, t_off)`` (s from
+reset) once the trigger has fired, ``None`` before (or if it never fires). The recorder gets the
+events ``"disturbance:on"`` and ``"disturbance:off"``. The push acts on the robot's own link, not on
+the tool, so the F/T sensor sees only its dynamic effect. The window also applies when
+``fp_adapter.robot_interface.SimRobot`` drives the env tick by tick.
 """
 
 from __future__ import annotations
 
+import math
+from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
@@ -36,14 +48,15 @@ from fp_adapter.hybrid_controller import (
 )
 from fp_adapter.robot_model import RobotModel
 from fp_adapter.spatial import matrix_to_quat
-from sims.base import Backend, CameraSpec
+from sims.base import ROBOT_LINKS, Backend, CameraSpec
 from sims.robot import HOME_Q
 from sims.scenes import make_backend
 from sims.tasks.base import GTFrame, Task
 
-__all__ = ["TaskEnv", "Recorder", "default_cameras"]
+__all__ = ["TaskEnv", "Recorder", "Disturbance", "default_cameras", "CONTACT_TRIGGER_N"]
 
 WRENCH_CONVENTION = "robot_on_environment; moment about tcp; world axes; gravity-compensated"
+CONTACT_TRIGGER_N = 2.0  # N: a "contact" trigger fires when the F/T force norm first exceeds it
 
 
 class Recorder(Protocol):
@@ -75,6 +88,52 @@ def default_cameras(width: int = 128, height: int = 128, depth: bool = False) ->
             CameraSpec("wrist", width, height, fov_deg=70.0, mount="wrist", depth=depth))
 
 
+@dataclass(frozen=True)
+class Disturbance:
+    """A scripted external push on the arm: ``force`` (N, world axes) on robot link ``link`` (one
+    of :data:`sims.base.ROBOT_LINKS`; default the Panda's forearm ``panda_link5``), at the link's
+    centre of mass, for ``duration_s`` seconds starting ``delay_s`` seconds after ``trigger``:
+
+    * ``"contact"``: the first tick at which the measured contact force (norm of the F/T force)
+      exceeds :data:`CONTACT_TRIGGER_N`;
+    * ``"phase:<name>"``: the first control step (50 Hz) at which the task's phase is ``<name>``;
+    * ``"time"``: the episode start (``t = 0``), so the window is ``[delay_s, delay_s + duration_s)``.
+
+    Invalid values (force not 3 finite numbers, ``duration_s <= 0``, ``delay_s < 0``, an unknown
+    link or trigger) raise :class:`ValueError`.
+    """
+
+    force: tuple[float, float, float]
+    duration_s: float
+    link: str = "panda_link5"
+    trigger: str = "contact"
+    delay_s: float = 0.5
+
+    def __post_init__(self) -> None:
+        try:
+            f = np.asarray(self.force, dtype=float).reshape(-1)
+        except (TypeError, ValueError):
+            f = np.full(1, np.nan)  # not numeric: rejected below
+        if f.shape != (3,) or not np.all(np.isfinite(f)):
+            raise ValueError(f"Disturbance: force must be 3 finite numbers (N), got {self.force!r}")
+        object.__setattr__(self, "force", tuple(float(v) for v in f))
+        if not (math.isfinite(float(self.duration_s)) and self.duration_s > 0):
+            raise ValueError(f"Disturbance: duration_s must be > 0 s, got {self.duration_s!r}")
+        if not (math.isfinite(float(self.delay_s)) and self.delay_s >= 0):
+            raise ValueError(f"Disturbance: delay_s must be >= 0 s, got {self.delay_s!r}")
+        if self.link not in ROBOT_LINKS:
+            raise ValueError(f"Disturbance: unknown link {self.link!r}; links are {list(ROBOT_LINKS)}")
+        if self.trigger not in ("contact", "time") and not (
+                self.trigger.startswith("phase:") and len(self.trigger) > len("phase:")):
+            raise ValueError(f"Disturbance: trigger {self.trigger!r} is not 'contact', 'time' or "
+                             "'phase:<name>'")
+
+    @property
+    def phase(self) -> str | None:
+        """The phase name of a ``"phase:<name>"`` trigger, else None."""
+        return self.trigger[len("phase:"):] if self.trigger.startswith("phase:") else None
+
+
 class TaskEnv:
     """One task on one backend. ``recorder`` (optional) receives every 1 kHz state sample,
     every image, the ground-truth frame at the control rate, and stage events."""
@@ -82,9 +141,10 @@ class TaskEnv:
     def __init__(self, task: Task, backend: str = "pybullet", control_hz: float = 50.0,
                  image_hz: float = 15.0, cameras: tuple[CameraSpec, ...] | None = None,
                  ft_noise: tuple[float, float] = (0.05, 0.002), render: bool = True,
-                 backend_factory=None) -> None:
+                 backend_factory=None, disturbance: Disturbance | None = None) -> None:
         """``backend_factory(**BackendConfig fields) -> Backend`` overrides the built-in
-        ``sims.scenes.make_backend(backend, ...)`` (a backend plug-in)."""
+        ``sims.scenes.make_backend(backend, ...)`` (a backend plug-in); ``disturbance``: a scripted
+        push in every episode (see :meth:`set_disturbance`)."""
         self.task = task
         self.backend_name = backend
         self.backend_factory = backend_factory
@@ -96,6 +156,20 @@ class TaskEnv:
         self.be: Backend | None = None
         self.recorder: Recorder | None = None
         self.rng = np.random.default_rng()
+        self.disturbance: Disturbance | None = None
+        self.disturbance_window: tuple[float, float] | None = None
+        self.set_disturbance(disturbance)
+
+    def set_disturbance(self, disturbance: Disturbance | None) -> None:
+        """Push the arm with ``disturbance`` in every episode from the next :meth:`reset` on
+        (``None``: no push). A ``"phase:<name>"`` trigger must name one of the task's phases."""
+        if disturbance is not None and not isinstance(disturbance, Disturbance):
+            raise TypeError(f"disturbance must be a Disturbance or None, got {type(disturbance)}")
+        phase = None if disturbance is None else disturbance.phase
+        if phase is not None and phase not in self.task.power_source_prior:
+            raise ValueError(f"Disturbance: task {self.task.name!r} has no phase {phase!r}; phases "
+                             f"are {sorted(self.task.power_source_prior)}")
+        self.disturbance = disturbance
 
     # -- episode ------------------------------------------------------------------------------
     def reset(self, seed: int | None = None, params: dict | None = None,
@@ -105,7 +179,7 @@ class TaskEnv:
             self.be.close()
         self.rng = np.random.default_rng(seed)
         self.seed = seed
-        self.params = self.task.sample(self.rng) if params is None else dict(params)
+        self.params = self.task.draw(self.rng) if params is None else dict(params)
         config = {"tool": self.task.tool, "ft_noise": self.ft_noise,
                   "seed": 0 if seed is None else seed, "cameras": self.cameras}
         self.be = be = (make_backend(self.backend_name, **config) if self.backend_factory is None
@@ -125,6 +199,10 @@ class TaskEnv:
         self.max_wrench = np.zeros(6)
         self._stage_seen: dict[str, float] = {}
         self._phase = None
+        self._ticks = 0
+        self._push = self.disturbance  # this episode's push; None once its window has ended
+        self._push_on = False
+        self.disturbance_window = None
         self._render_if_due()
         self.task.update_stages(be, be.t)
         self._record_gt()
@@ -164,6 +242,9 @@ class TaskEnv:
         st = be.read()
         self.task.on_tick(be, st.t)
         tau = ctl.compute(st.t, st.q, st.dq, st.wrench)
+        if self._push is not None:
+            self._disturb(st.t, st.wrench)
+        self._ticks += 1
         self.state = st
         np.maximum(self.max_wrench, np.abs(st.wrench), out=self.max_wrench)
         if self.recorder is not None:
@@ -173,6 +254,36 @@ class TaskEnv:
             self.faults.append(f"t={st.t:.3f}s controller fault: {ctl.fault.reason}")
         be.step(tau)
         self._render_if_due()
+
+    def _disturb(self, t: float, wrench: np.ndarray) -> None:
+        """Fire the trigger, then apply the push on the ticks of its window (time ``t``, s, of the
+        tick about to be stepped; ``wrench`` its F/T reading)."""
+        d, be = self._push, self.be
+        if self.disturbance_window is None:
+            if d.trigger == "time":
+                fired, t0 = True, 0.0
+            elif d.trigger == "contact":
+                fired, t0 = float(np.linalg.norm(wrench[:3])) > CONTACT_TRIGGER_N, t
+            else:  # a phase, checked at the control rate (as env.step reports it)
+                per = max(1, int(round(1.0 / (self.control_hz * be.dt))))
+                fired, t0 = self._ticks % per == 0 and self.task.phase(be) == d.phase, t
+            if not fired:
+                return
+            self.disturbance_window = (t0 + d.delay_s, t0 + d.delay_s + d.duration_s)
+        t_on, t_off = self.disturbance_window
+        eps = 0.5 * be.dt  # tick times accumulate float error: compare to half a tick
+        if t + eps < t_on:
+            return
+        if t + eps >= t_off:
+            if self._push_on and self.recorder is not None:
+                self.recorder.add_stage(t, "disturbance:off")
+            self._push, self._push_on = None, False
+            return
+        if not self._push_on:
+            self._push_on = True
+            if self.recorder is not None:
+                self.recorder.add_stage(t, "disturbance:on")
+        be.apply_link_force(d.link, np.asarray(d.force))
 
     def _render_if_due(self) -> None:
         be = self.be

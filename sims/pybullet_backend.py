@@ -10,6 +10,13 @@ Engine facts this module handles (each checked in ``tests/test_backends.py``):
   moment about the tool's centre of mass; it is converted at this boundary (:func:`ft_to_tcp_wrench`);
 * link states are cached from before the last integration step unless
   ``computeForwardKinematics=1`` is asked, which puts them one tick behind the joint states;
+* a smooth Bullet cylinder lying on its side drifts into a roll by itself (contact-manifold jitter:
+  from rest, ~0.15 m in 3 s on the compliant table); dynamic cylinders get a rolling friction of
+  :data:`CYLINDER_ROLLING_FRICTION` (Bullet combines it with the partner's Coulomb coefficient, 1
+  for the table and the tool), which holds them still and resists a roll with
+  ``CYLINDER_ROLLING_FRICTION * N`` N*m, a rolling-resistance coefficient below 0.01 for
+  the task's cylinders (SAPIEN's cylinder stays at rest without it);
+* forces applied with ``applyExternalForce`` act for the next ``stepSimulation`` only;
 * quaternions cross as ``[x, y, z, w]`` only inside this file.
 """
 
@@ -20,13 +27,22 @@ import pybullet as pb
 from numba import njit
 
 from fp_adapter.spatial import cross3, quat_from_xyzw, quat_to_matrix, quat_to_xyzw
-from sims.base import GRAVITY, Backend, BackendConfig, CameraFrame, ObjectSpec, RobotState
+from sims.base import (
+    GRAVITY,
+    ROBOT_LINKS,
+    Backend,
+    BackendConfig,
+    CameraFrame,
+    ObjectSpec,
+    RobotState,
+)
 from sims.render import add_pybullet_visual, camera_pose, render_pybullet
 from sims.robot import ARM_JOINTS, FT_JOINT
 
 __all__ = ["PyBulletBackend"]
 
 TOOL_FRICTION = 1.0  # the tool's own coefficient: PyBullet multiplies it with the object's
+CYLINDER_ROLLING_FRICTION = 2e-4  # m, on dynamic cylinders: stops Bullet's spurious roll
 
 
 @njit(cache=True)
@@ -82,6 +98,11 @@ class PyBulletBackend(Backend):
                  for j in range(pb.getNumJoints(self.robot, physicsClientId=c))}
         self._arm = [names[n] for n in ARM_JOINTS]
         self._ft = names[FT_JOINT]  # link index == joint index in PyBullet
+        self._links = {pb.getJointInfo(self.robot, j, physicsClientId=c)[12].decode(): j
+                       for j in range(pb.getNumJoints(self.robot, physicsClientId=c))}
+        self._links[pb.getBodyInfo(self.robot, physicsClientId=c)[0].decode()] = -1  # the base
+        if set(self._links) != set(ROBOT_LINKS):
+            raise RuntimeError(f"pybullet: robot links {sorted(self._links)}, expected {ROBOT_LINKS}")
         self._read_idx = self._arm + [self._ft]
         for link in [-1, *range(pb.getNumJoints(self.robot, physicsClientId=c))]:
             pb.changeDynamics(self.robot, link, linearDamping=0.0, angularDamping=0.0,
@@ -103,6 +124,8 @@ class PyBulletBackend(Backend):
             raise ValueError(f"pybullet: object {spec.name!r} already exists")
         body = add_pybullet_visual(self.client, spec, collision=spec.collide)
         kw = {"lateralFriction": spec.friction, "linearDamping": 0.0, "angularDamping": 0.0}
+        if spec.kind == "cylinder" and spec.mass > 0:
+            kw["rollingFriction"] = CYLINDER_ROLLING_FRICTION
         if spec.contact_stiffness is not None:
             damping = spec.contact_damping
             if damping is None:
@@ -184,9 +207,22 @@ class PyBulletBackend(Backend):
             total[3:] += cross3(point - tcp, f)
         return total
 
-    def apply_external_force(self, force: np.ndarray, point: np.ndarray) -> None:
-        pb.applyExternalForce(self.robot, self._ft, list(map(float, force)),
-                              list(map(float, point)), pb.WORLD_FRAME, physicsClientId=self.client)
+    def apply_link_force(self, link: str, force: np.ndarray, point: np.ndarray | None = None) -> None:
+        force, point = self.check_link_force(link, force, point)
+        if point is None:
+            point = self.link_com(link)
+        # WORLD_FRAME: force and point in world coordinates; cleared by the next stepSimulation.
+        pb.applyExternalForce(self.robot, self._links[link], force.tolist(), point.tolist(),
+                              pb.WORLD_FRAME, physicsClientId=self.client)
+
+    def link_com(self, link: str) -> np.ndarray:
+        self.check_link(link)
+        i = self._links[link]
+        if i < 0:
+            pos, _ = pb.getBasePositionAndOrientation(self.robot, physicsClientId=self.client)
+            return np.array(pos)
+        ls = pb.getLinkState(self.robot, i, computeForwardKinematics=1, physicsClientId=self.client)
+        return np.array(ls[0])  # linkWorldPosition: the link's centre of mass
 
     def render(self, camera: str) -> CameraFrame:
         spec = self.cameras[camera]

@@ -71,6 +71,16 @@ The counterpart of :mod:`sims.pybullet_backend`, with the same semantics at the
 * ``ObjectSpec.collide = False`` (visual-only, static): a static body whose collision groups meet
   nothing, so poses and rendering work as for any object.
 * ``scene.get_contacts()`` impulses are normal-only: :meth:`contact_wrench` lacks friction.
+* A dynamic ``PhysxCollisionShapeCylinder`` lying on its side rolls away by itself once it turns
+  at all: kicked with 0.05 rad/s about its axis on a rigid plane it speeds up to ~7 rad/s
+  within a second, rigid or compliant, PGS or TGS (contact generation feeds energy into the roll;
+  a 32-gon convex prism rolled off too, a 16-gon one did not). Dynamic cylinders therefore get
+  PhysX angular damping :data:`CYLINDER_ANGULAR_DAMPING` (a torque ``c I w``: ~0.015 N*m at
+  1 rad/s for the push-and-flip cylinder, a few per cent of the flip moment), the counterpart of
+  PyBullet's rolling friction on cylinders. Kicked as above, the damped cylinder comes to rest
+  within 2 cm.
+* ``add_force_at_point`` / ``add_force_torque`` on a link accumulate into PhysX's force buffer,
+  which each ``scene.step()`` consumes and clears: :meth:`apply_link_force` acts for one step.
 * Rendering: without a render device SAPIEN cannot draw; a :class:`sims.render.MirrorRenderer`
   (visual-only PyBullet copy, TinyRenderer) is posed from SAPIEN's joints and object poses. Where a
   SAPIEN ``RenderSystem`` can be created, a SAPIEN camera is used instead.
@@ -96,6 +106,7 @@ import numpy as np
 from fp_adapter.spatial import cross3, frame_with_z, matrix_to_quat, pose7_split, quat_to_matrix
 from sims.base import (
     GRAVITY,
+    ROBOT_LINKS,
     Backend,
     BackendConfig,
     CameraFrame,
@@ -114,6 +125,8 @@ SOLVER_POSITION_ITERATIONS = 10
 SOLVER_VELOCITY_ITERATIONS = 1
 SPRING_MASS = 0.5     # kg, the moving body of a spring-mounted (compliant static) object
 SPRING_ROT_STIFFNESS = 1e5  # N*m/rad, holds the spring-mounted body's swing rotation
+#: 1/s, PhysX angular damping of dynamic cylinders: damps SAPIEN's spurious roll (module docstring)
+CYLINDER_ANGULAR_DAMPING = 20.0
 
 SUPPORT_FRICTION = 1.0  # a support's own coefficient (ObjectSpec enforces it)
 
@@ -237,6 +250,9 @@ class SapienBackend(Backend):
             j.set_drive_properties(0.0, 0.0)
             j.set_armature(np.zeros(1, dtype=np.float32))
         links = self.robot.links
+        self._links = {lk.name: lk for lk in links}
+        if set(self._links) != set(ROBOT_LINKS):
+            raise RuntimeError(f"sapien: robot links {sorted(self._links)}, expected {ROBOT_LINKS}")
         self._tool_index = next(i for i, lk in enumerate(links) if lk.name == TOOL_LINK)
         self._tool = links[self._tool_index]
         if self._tool.joint.name != FT_JOINT:
@@ -403,7 +419,8 @@ class SapienBackend(Backend):
             body.set_inertia(_inertia_diag(spec, mass))
             body.set_cmass_local_pose(sapien.Pose())
             body.set_linear_damping(0.0)
-            body.set_angular_damping(0.0)
+            body.set_angular_damping(CYLINDER_ANGULAR_DAMPING if spec.kind == "cylinder" and not static
+                                     else 0.0)
             body.set_solver_position_iterations(SOLVER_POSITION_ITERATIONS)
             body.set_solver_velocity_iterations(SOLVER_VELOCITY_ITERATIONS)
             entity.add_component(body)
@@ -541,10 +558,21 @@ class SapienBackend(Backend):
                 total[3:] += cross3(np.asarray(pt.position, dtype=float) - tcp, f)
         return total
 
-    def apply_external_force(self, force: np.ndarray, point: np.ndarray) -> None:
-        # PhysX clears accumulated forces after each simulate: this acts for the next step only.
-        self._tool.add_force_at_point(np.asarray(force, dtype=np.float32),
-                                      np.asarray(point, dtype=np.float32))
+    def apply_link_force(self, link: str, force: np.ndarray, point: np.ndarray | None = None) -> None:
+        force, point = self.check_link_force(link, force, point)
+        lk = self._links[link]
+        # PhysX clears accumulated forces after each simulate: this acts for the next step only
+        # (tests/test_disturbance.py checks it).
+        if point is None:
+            lk.add_force_torque(force.astype(np.float32), np.zeros(3, dtype=np.float32))
+        else:
+            lk.add_force_at_point(force.astype(np.float32), point.astype(np.float32))
+
+    def link_com(self, link: str) -> np.ndarray:
+        self.check_link(link)
+        lk = self._links[link]
+        p, R = _pose_pR(lk.entity_pose)
+        return p + R @ np.asarray(lk.cmass_local_pose.p, dtype=float)
 
     # -- rendering -----------------------------------------------------------------------------
     def render(self, camera: str) -> CameraFrame:

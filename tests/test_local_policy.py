@@ -560,3 +560,44 @@ def test_scheduler_accepts_the_policys_output(dataset, episodes):
             posted += sched.finish(req, sched.local_policy(req.obs), t + 0.005)
     assert posted >= 10 and sched.stats["malformed"] == 0 and sched.stats["nonfinite"] == 0
     assert sched.stats["inference_errors"] == 0
+
+
+# -- robustness of the inputs ------------------------------------------------------------------
+def test_force_scale_scales_only_the_force_history(dataset):
+    from fp_adapter.local_dataset import FORCE_COLUMNS
+
+    items = np.linspace(0, len(dataset) - 1, 12).astype(int)
+    plain = dataset.batch(items, np.random.default_rng(3))
+    scaled = dataset.batch(items, np.random.default_rng(3), force_scale=(0.5, 2.0))
+    p0, p1 = plain["proprio"].numpy(), scaled["proprio"].numpy()
+    others = np.ones(p0.shape[-1], bool)
+    others[FORCE_COLUMNS] = False
+    assert np.array_equal(p0[..., others], p1[..., others])
+    for k in ("actions", "wrench", "mask", "frame_R"):  # NaN: wrench on position axes
+        assert np.array_equal(plain[k].numpy(), scaled[k].numpy(), equal_nan=True), k
+    f0, f1 = p0[..., FORCE_COLUMNS], p1[..., FORCE_COLUMNS]
+    big = np.abs(f0) > 0.5
+    ratio = (f1[big] / f0[big]).reshape(-1)
+    assert ratio.size and np.all((ratio >= 0.5 - 1e-6) & (ratio <= 2.0 + 1e-6))
+    per_sample = [np.unique(np.round(f1[i][big[i]] / f0[i][big[i]], 5)) for i in range(len(items))
+                  if big[i].any()]
+    assert all(u.size == 1 for u in per_sample)  # one factor per sample
+    with pytest.raises(ValueError, match="force_scale"):
+        TrainConfig(force_scale=(2.0, 1.0))
+
+
+def test_input_std_floors_are_physical_and_inputs_saturate(dataset):
+    from fp_adapter.local_dataset import PHI_STD_FLOOR, PROPRIO_FEATURES, PROPRIO_STD_FLOOR
+    from fp_adapter.local_policy import INPUT_CLIP
+
+    stats = compute_stats(dataset)
+    std = stats["proprio"][1]
+    assert std.shape == (len(PROPRIO_FEATURES),)
+    assert np.all(std >= PROPRIO_STD_FLOOR - 1e-7)
+    # a constant rotation feature (a scripted expert never tilts) is floored at ~3 degrees, so a
+    # 1 degree tilt at deployment is a fraction of a standard deviation, not 17
+    assert PROPRIO_STD_FLOOR[PROPRIO_FEATURES.index("up_x")] == pytest.approx(0.05)
+    assert np.all(stats["phi"][1] >= PHI_STD_FLOOR - 1e-7)
+    net = _net(dataset)
+    x = torch.full((1, 3, len(PROPRIO_FEATURES)), 1e6)
+    assert float(net.norm_input("proprio", x).abs().max()) == pytest.approx(INPUT_CLIP)

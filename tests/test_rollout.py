@@ -142,3 +142,15 @@ def test_plugin_backend_env_matches_the_built_in_reset():
     finally:
         a.close()
         b.close()
+
+
+def test_summary_averages_a_metric_over_the_trials_that_have_it():
+    from fp_adapter.rollout import RolloutConfig, summarize
+
+    base = {"stages": {"contact": 1.0}, "success": True, "sim_s": 1.0, "wall_s": 1.0,
+            "max_contact_force_n": 3.0, "controller_fault": None, "command_rejections": 0,
+            "scheduler": {}, "inference_calls": 1, "inference_s_mean": 0.01}
+    trials = [{**base, "seed": 0}, {**base, "seed": 1, "scrape_force_mean_n": 12.0},
+              {**base, "seed": 2, "scrape_force_mean_n": 20.0}]
+    out = summarize(trials, RolloutConfig(task="scrape-easy"), stage_names=("contact",))
+    assert out["scrape_force_mean_n"] == 16.0 and out["final"] == 1.0

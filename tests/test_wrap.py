@@ -104,11 +104,13 @@ def test_subprocess_exit_code_and_debug_traceback():
     assert r.returncode != 0 and "Traceback" in r.stderr and "PluginError" in r.stderr
 
 
-def test_local_policy_is_refused_with_a_clear_message(capsys):
-    assert main(["wrap", str(HOLD), "--local", "ckpt/local.pt"]) == 2
+def test_missing_local_checkpoint_and_method_mismatch_are_clear(capsys):
+    assert main(["wrap", str(HOLD), "--local", "ckpt/local"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "--local ckpt/local.pt: the local force policy is not integrated " \
-                               "yet" in err[0]
+    assert len(err) == 1 and "ckpt/local: no such checkpoint directory" in err[0], err
+    assert main(["wrap", str(HOLD), "--method", "force-policy"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "method force-policy needs --local CKPT" in err[0], err
 
 
 def test_missing_file_and_unknown_task_or_backend(capsys):
@@ -135,7 +137,7 @@ def test_two_candidates_run_when_one_is_chosen(capsys):
 EVAL_KEYS = {"task", "backend", "method", "policy", "privileged", "trials", "seed", "stages",
              "final", "success_rate", "pushed_distance_cm", "max_tilt_deg", "max_contact_force_n",
              "faults", "scheduler_faults", "inference_s_mean", "latency", "sim_s", "wall_s",
-             "per_trial", "note", "plugin", "validation"}
+             "per_trial", "note", "plugin", "validation", "variant"}
 
 
 def _scripted_flip(trials: int, *extra: str) -> dict:
@@ -164,7 +166,7 @@ def test_scripted_stand_in_end_to_end_on_flip_pushes():
     assert 0.0 <= res["stages"]["flip"] <= 1.0 and res["final"] == res["stages"]["flip"]
     assert res["pushed_distance_cm"] < 5.0 and res["max_contact_force_n"] > 2.0
     assert res["validation"]["phi_derived"] is True and res["validation"]["waypoints"] == 10
-    assert "not integrated yet" in res["note"]
+    assert "position control" in res["note"]
     assert all(t["sim_s"] <= 18.0 + 1e-6 for t in res["per_trial"])
 
 

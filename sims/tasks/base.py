@@ -5,10 +5,16 @@ reads privileged state through the :class:`sims.base.Backend` interface only, so
 on PyBullet and SAPIEN. Stage flags are computed from privileged state; the ground-truth
 interaction frame (origin at the TCP, z along the dominant wrench intent, x along the motion intent,
 as the paper defines it) is given wherever the geometry makes it known.
+
+Object variants (a generalisation table's "unseen objects"): :attr:`Task.variants` names sets of
+parameter overrides; :meth:`Task.set_variant` picks one and :meth:`Task.draw` (what
+``TaskEnv.reset`` calls) applies it on top of :meth:`Task.sample`, so the seed still draws every
+parameter the variant leaves alone, and records the name as ``params["variant"]``.
 """
 
 from __future__ import annotations
 
+import copy
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 
@@ -92,10 +98,50 @@ class Task(ABC):
     power_source_prior: dict[str, str] = {}
     #: The task's force band while it works, N (for plots and demo checks).
     force_band_n: tuple[float, float] = (0.0, 0.0)
+    #: Object variants: name -> parameter overrides (keys of :meth:`sample`'s dict, JSON-ready
+    #: values) applied on top of what :meth:`sample` draws. ``"default"`` (no override) always
+    #: exists, listed or not.
+    variants: dict[str, dict] = {"default": {}}
 
     def __init__(self) -> None:
         self.params: dict = {}
         self.tracker = StageTracker(self.stages, self.half_credit)
+        self.variant = "default"
+
+    # -- variants ----------------------------------------------------------------------------------
+    @classmethod
+    def variant_names(cls) -> tuple[str, ...]:
+        """``"default"`` first, then the other variants in alphabetical order."""
+        return ("default", *sorted(n for n in cls.variants if n != "default"))
+
+    def set_variant(self, name: str) -> None:
+        """Use variant ``name`` for the layouts drawn from now on (:meth:`draw`; a scene already
+        built keeps its parameters). Unknown names raise :class:`ValueError` listing the
+        variants."""
+        if name not in self.variant_names():
+            raise ValueError(f"task {self.name!r}: unknown variant {name!r}; variants are "
+                             f"{list(self.variant_names())}")
+        self.variant = name
+
+    def apply_variant(self, params: dict) -> dict:
+        """A copy of ``params`` with the current variant's overrides applied, made consistent by
+        :meth:`complete_variant`, and the variant's name under ``"variant"``. An override of a key
+        that ``params`` lacks raises :class:`KeyError` (a misspelt variant)."""
+        overrides = copy.deepcopy(self.variants.get(self.variant, {}))
+        unknown = sorted(set(overrides) - set(params))
+        if unknown:
+            raise KeyError(f"task {self.name!r}: variant {self.variant!r} overrides {unknown}, "
+                           f"which sample() does not draw")
+        return self.complete_variant({**copy.deepcopy(params), **overrides, "variant": self.variant})
+
+    def complete_variant(self, params: dict) -> dict:
+        """Make parameters that depend on each other agree after the overrides (a hook; the
+        default returns ``params`` unchanged)."""
+        return params
+
+    def draw(self, rng: np.random.Generator) -> dict:
+        """The layout of an episode: :meth:`sample` from ``rng``, then :meth:`apply_variant`."""
+        return self.apply_variant(self.sample(rng))
 
     @abstractmethod
     def sample(self, rng: np.random.Generator) -> dict:

@@ -15,6 +15,17 @@ three times the ≈ 15 N the flip needs, as in the paper. Its displacement ``d``
 
 Stages (accumulated): ``push`` (front face within 6 mm of the wall), ``flip`` (long axis within 15
 degrees of vertical and the box at rest; 0.5 for a partial flip: more than 45 degrees reached).
+
+Shapes (``params["shape"]``): ``"box"``, or ``"cylinder"``: a cylinder lying on its side with its
+axis along the box's long axis (the push direction), length ``L`` and diameter ``D``, recorded as
+``box_size = [L, D, D]`` so that every consumer of ``box_size`` keeps working; it flips onto its
+front end face. Everything downstream sees the object through :meth:`PushAndFlip.box_frame`, a
+box-like frame (x along the long axis toward the wall, z "up" across it) that for the cylinder is
+the roll-free frame of its axis (a cylinder rolling about its own axis changes nothing).
+
+Variants (:attr:`PushAndFlip.variants`, "unseen objects"): ``large`` / ``small`` boxes (1.25x /
+0.8x the nominal 12 x 8 x 5 cm), ``cylinder`` (diameter = the drawn box height), ``heavy`` /
+``light`` (box mass), ``soft`` / ``stiff`` (contact stiffness), ``blue`` (colour).
 """
 
 from __future__ import annotations
@@ -28,9 +39,13 @@ from sims.base import Backend, ObjectSpec
 from sims.robot import PUSHER
 from sims.tasks.base import TABLE_TOP, GTFrame, Task, table_spec
 
-__all__ = ["PushAndFlip"]
+__all__ = ["PushAndFlip", "SHAPES", "roll_free_frame"]
 
 DOWN = np.diag([1.0, -1.0, -1.0])  # tool z down, tool x along world x
+SHAPES = ("box", "cylinder")
+#: Box frame (x long axis, y, z) -> cylinder body frame (axis z): the cylinder's axis is box x.
+_CYL_IN_BOX = axis_angle_to_matrix([0.0, 1.0, 0.0], math.pi / 2)
+_EZ = np.array([0.0, 0.0, 1.0])
 
 
 class PushAndFlip(Task):
@@ -44,6 +59,21 @@ class PushAndFlip(Task):
     # the motion dominates the power (dissipative: x along the slide, z the face normal).
     power_source_prior = {"free": "structural", "push": "structural", "flip": "dissipative"}
     force_band_n = (8.0, 25.0)
+    shape = "box"  # the built object's shape (set by build())
+    #: Overrides on top of :meth:`sample` (nominal box 0.12 x 0.08 x 0.05 m, 0.4-0.6 kg, contact
+    #: stiffness 2.5e4-4e4 N/m, reddish); the cylinder's diameter follows the drawn box height
+    #: (:meth:`complete_variant`).
+    variants = {
+        "default": {},
+        "large": {"box_size": [0.15, 0.10, 0.0625]},
+        "small": {"box_size": [0.096, 0.064, 0.04]},
+        "cylinder": {"shape": "cylinder"},
+        "heavy": {"box_mass": 0.8},
+        "light": {"box_mass": 0.3},
+        "soft": {"contact_stiffness": 1.0e4},
+        "stiff": {"contact_stiffness": 1.0e5},
+        "blue": {"box_rgba": [0.12, 0.25, 0.85, 1.0]},
+    }
 
     def sample(self, rng: np.random.Generator) -> dict:
         u = rng.uniform
@@ -64,9 +94,22 @@ class PushAndFlip(Task):
             "shape": "box",
         }
 
+    def complete_variant(self, params: dict) -> dict:
+        """A cylinder is ``L`` long with diameter ``D`` = the drawn height: ``box_size = [L, D, D]``."""
+        if params["shape"] == "cylinder":
+            L, _, D = params["box_size"]
+            params["box_size"] = [L, D, D]
+        return params
+
     def build(self, backend: Backend, params: dict) -> None:
         self.params = p = params
         L, W, H = p["box_size"]
+        shape = p.get("shape", "box")
+        if shape not in SHAPES:
+            raise ValueError(f"push-and-flip: shape {shape!r} not in {SHAPES}")
+        if shape == "cylinder" and not math.isclose(W, H):
+            raise ValueError(f"push-and-flip: a cylinder needs box_size [L, D, D], got {[L, W, H]}")
+        self.shape = shape
         backend.add_object(table_spec())
         wall_half = (0.03, 0.12, 0.06)
         self.wall0 = np.array([p["wall_x"] + wall_half[0], 0.0, TABLE_TOP + wall_half[2]])
@@ -76,10 +119,13 @@ class PushAndFlip(Task):
         R = axis_angle_to_matrix([0, 0, 1], math.radians(p["box_yaw_deg"]))
         c = np.array([p["wall_x"] - p["gap"] - L / 2, p["box_y"], TABLE_TOP + H / 2])
         k = p["contact_stiffness"]
-        backend.add_object(ObjectSpec("box", "box", (L / 2, W / 2, H / 2),
-                                      pose=(*c, *matrix_to_quat(R)), mass=p["box_mass"],
-                                      friction=p["box_friction"], rgba=tuple(p["box_rgba"]),
-                                      contact_stiffness=k,
+        if shape == "cylinder":  # axis (body z) along the box's long axis
+            kind, size, R = "cylinder", (H / 2, L / 2), R @ _CYL_IN_BOX
+        else:
+            kind, size = "box", (L / 2, W / 2, H / 2)
+        backend.add_object(ObjectSpec("box", kind, size, pose=(*c, *matrix_to_quat(R)),
+                                      mass=p["box_mass"], friction=p["box_friction"],
+                                      rgba=tuple(p["box_rgba"]), contact_stiffness=k,
                                       contact_damping=2 * 0.7 * math.sqrt(k * p["box_mass"])))
         self.max_tilt_deg = 0.0
 
@@ -91,8 +137,20 @@ class PushAndFlip(Task):
 
     # -- privileged state --------------------------------------------------------------------------
     def box_frame(self, backend: Backend) -> tuple[np.ndarray, np.ndarray]:
+        """Centre (m, world) and box-like rotation of the object: x its long axis (toward the
+        wall at the start), z across it, up while it lies. For the cylinder: the roll-free frame
+        of its axis (:func:`roll_free_frame`)."""
         pose = backend.object_pose("box")
-        return pose[:3], quat_to_matrix(pose[3:])
+        R = quat_to_matrix(pose[3:])
+        if self.shape == "cylinder":
+            R_box = R @ _CYL_IN_BOX.T  # the body-fixed box-like frame, used where a is vertical
+            return pose[:3], roll_free_frame(R_box[:, 0], R_box[:, 1])
+        return pose[:3], R
+
+    def box_pose7(self, backend: Backend) -> np.ndarray:
+        """:meth:`box_frame` as ``[x, y, z, qw, qx, qy, qz]``."""
+        c, R = self.box_frame(backend)
+        return np.concatenate([c, matrix_to_quat(R)])
 
     def tilt_deg(self, backend: Backend) -> float:
         """Angle of the box's long axis above the horizontal (0 lying, 90 upright)."""
@@ -100,15 +158,21 @@ class PushAndFlip(Task):
         return math.degrees(math.asin(min(1.0, abs(float(R[2, 0])))))
 
     def privileged(self, backend: Backend) -> dict:
-        return {"box": backend.object_pose("box"), "wall": backend.object_pose("wall"),
+        """``box``: the object's box-like pose (:meth:`box_frame`, also for the cylinder)."""
+        return {"box": self.box_pose7(backend), "wall": backend.object_pose("wall"),
                 "tilt_deg": self.tilt_deg(backend), "wall_face_x": self._wall_face_x(backend)}
 
     def _wall_face_x(self, backend: Backend) -> float:
         return float(backend.object_pose("wall")[0] - 0.03)
 
     def _front_gap(self, backend: Backend) -> float:
+        """Distance (m) along world x from the object's frontmost point to the wall's face."""
         c, R = self.box_frame(backend)
         L, W, H = self.params["box_size"]
+        if self.shape == "cylinder":  # the rim of an end face: h |a_x| + r sqrt(1 - a_x^2)
+            ax = float(R[0, 0])
+            front = float(c[0]) + 0.5 * L * abs(ax) + 0.5 * H * math.sqrt(max(0.0, 1.0 - ax * ax))
+            return self._wall_face_x(backend) - front
         corners = np.array([[sx * L / 2, sy * W / 2, sz * H / 2] for sx in (-1, 1)
                             for sy in (-1, 1) for sz in (-1, 1)])
         return self._wall_face_x(backend) - float((c + corners @ R.T)[:, 0].max())
@@ -141,7 +205,8 @@ class PushAndFlip(Task):
 
     def gt_frame(self, backend: Backend) -> GTFrame:
         """z: inward normal of the box's back face (the pushing direction), x: up that face (the
-        direction the contact moves during the flip); "none" out of contact."""
+        direction the contact moves during the flip); "none" out of contact. The same for the
+        cylinder's back end face (:meth:`box_frame`)."""
         tcp, _ = backend.tcp_pose()
         if np.linalg.norm(backend.contact_wrench()[:3]) < 0.5:
             return GTFrame(tcp, np.eye(3), "none")
@@ -155,3 +220,17 @@ class PushAndFlip(Task):
         d = np.linalg.norm(backend.object_pose("wall")[:2] - self.wall0[:2])
         return {"pushed_distance_cm": round(float(100 * d), 3),
                 "max_tilt_deg": round(self.max_tilt_deg, 2)}
+
+
+def roll_free_frame(axis: np.ndarray, y_fallback: np.ndarray) -> np.ndarray:
+    """Rotation with x along the unit ``axis``, y horizontal (``z_world x axis``) and z = x × y,
+    "up" across the axis; where the axis is vertical, y is ``y_fallback`` made normal to it."""
+    x = np.asarray(axis, dtype=float)
+    x = x / np.linalg.norm(x)
+    y = np.cross(_EZ, x)
+    n = float(np.linalg.norm(y))
+    if n < 1e-6:
+        y = np.asarray(y_fallback, dtype=float) - float(np.dot(y_fallback, x)) * x
+        n = float(np.linalg.norm(y))
+    y = y / n
+    return np.column_stack([x, y, np.cross(x, y)])

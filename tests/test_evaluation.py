@@ -1,0 +1,173 @@
+"""``fp-adapter eval`` / the rollout's methods: the execution layer per method, the local force
+policy inside the rollout, parallel trials that agree with serial ones, the result files, and
+clear errors for what cannot run."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from fp_adapter.cli import METHODS as CLI_METHODS
+from fp_adapter.cli import main
+from fp_adapter.local_checkpoint import save_checkpoint
+from fp_adapter.local_dataset import DerivedPhi
+from fp_adapter.local_policy import LocalPolicyConfig, LocalPolicyNet
+from fp_adapter.rollout import METHODS, RolloutConfig, run_trial, scheduler_config
+
+TINY = LocalPolicyConfig(image_size=16, widths=(4, 8, 8, 8), embed_dim=16, history=8, horizon=4,
+                         gru_hidden=16, head_hidden=(16, 8), mip_hidden=32,
+                         phi_dim=DerivedPhi().dim)
+FAST = ["--latency", "0.05", "--local-latency", "0.005", "--max-seconds", "1.2"]
+
+
+@pytest.fixture(scope="module")
+def tiny_ckpt(tmp_path_factory) -> Path:
+    """A randomly initialised local policy (untrained: the tests check plumbing, not skill)."""
+    torch.manual_seed(0)
+    d = tmp_path_factory.mktemp("tiny_local") / "ck"
+    save_checkpoint(d, LocalPolicyNet(TINY), DerivedPhi().describe(),
+                    {"demo_backend": "pybullet", "demo_task": "push-and-flip"})
+    return d
+
+
+def _eval(args: list[str], capsys) -> tuple[int, dict | str]:
+    code = main(["eval", *args])
+    out = capsys.readouterr()
+    if code != 0:
+        return code, out.err
+    return code, json.loads(out.out)
+
+
+def test_methods_and_their_execution_layers():
+    assert CLI_METHODS == METHODS == ("global", "global+scheduler", "force-policy")
+    seq = scheduler_config("global")
+    assert (seq.mode, seq.interpolation) == ("sequential", "linear")
+    for m in ("global+scheduler", "force-policy"):
+        c = scheduler_config(m)
+        assert (c.mode, c.interpolation) == ("dtw", "ruckig")
+    assert RolloutConfig(method="global").scheduler.mode == "sequential"
+    with pytest.raises(ValueError, match="unknown method 'vision'"):
+        RolloutConfig(method="vision")
+    with pytest.raises(ValueError, match="local_latency_s"):
+        RolloutConfig(local_latency_s=-1.0)
+
+
+def test_run_trial_checks_that_the_method_matches_the_local_policy():
+    with pytest.raises(ValueError, match="needs a local force policy"):
+        run_trial(None, None, 0, RolloutConfig(method="force-policy"))
+    with pytest.raises(ValueError, match="no local policy expected"):
+        run_trial(None, None, 0, RolloutConfig(method="global"), local=object())
+
+
+def test_eval_force_policy_parallel_equals_serial_and_writes_everything(tiny_ckpt, tmp_path,
+                                                                         capsys):
+    common = ["--task", "flip", "--policy", "scripted-privileged", "--local", str(tiny_ckpt),
+              "--trials", "2", "--seed", "20000", *FAST, "--json"]
+    code, par = _eval([*common, "--workers", "2", "--out", str(tmp_path / "par")], capsys)
+    assert code == 0, par
+    code, ser = _eval([*common, "--workers", "1", "--out", str(tmp_path / "ser")], capsys)
+    assert code == 0, ser
+    for key in ("task", "backend", "method", "trials", "stages", "final", "ci95",
+                "pushed_distance_cm", "max_contact_force_n", "faults", "stage_names",
+                "local_authority_fraction", "local_labels", "local_train_backend", "command"):
+        assert key in par, key
+    assert par["task"] == "push-and-flip" and par["method"] == "force-policy"
+    assert par["local_labels"] == "adaptive" and par["local_train_backend"] == "pybullet"
+    assert set(par["ci95"]) == {"push", "flip"} and par["stage_names"] == ["push", "flip"]
+    # injected latencies: the trials do not depend on which process ran them
+    for a, b in zip(par["per_trial"], ser["per_trial"], strict=True):
+        assert a["seed"] == b["seed"]
+        assert a["max_contact_force_n"] == pytest.approx(b["max_contact_force_n"], abs=1e-9)
+        assert a["pushed_distance_cm"] == b["pushed_distance_cm"]
+    files = par["files"]
+    res = json.loads(Path(files["result"]).read_text())
+    assert res["name"] == "push-and-flip__pybullet__force-policy__scripted-privileged"
+    assert "trace" not in res["per_trial"][0]
+    tr = np.load(files["traces"][0])
+    assert tr["wrench"].shape[1] == 6 and tr["t"].shape == tr["authority"].shape
+    assert np.allclose(np.diff(tr["t"]), 0.02)
+    assert Path(files["plot"]).stat().st_size > 1000
+
+
+@pytest.mark.slow
+def test_demos_band_gives_in_band_fractions(tmp_path, capsys):
+    from sims.collect import collect
+
+    demos = tmp_path / "demos"
+    collect("push-and-flip", "pybullet", 3, demos, seed=7, image_size=16, progress=False)
+    code, res = _eval(["--task", "flip", "--policy", "scripted-privileged", "--method",
+                       "global+scheduler", "--trials", "1", "--latency", "0.05",
+                       "--max-seconds", "6", "--demos", str(demos), "--out",
+                       str(tmp_path / "r"), "--json"], capsys)
+    assert code == 0, res
+    lo, hi = res["force_band_n"]
+    assert 0 < lo < hi < 60
+    f = res["per_trial"][0]["in_band_fraction"]
+    assert f is None or 0.0 <= f <= 1.0
+
+
+def test_wrap_runs_the_local_policy(tiny_ckpt, capsys):
+    code = main(["wrap", "plugins/scripted_global.py", "--task", "flip", "--local",
+                 str(tiny_ckpt), "--max-seconds", "0.6", "--latency", "0.05", "--json"])
+    out = capsys.readouterr()
+    assert code == 0, out.err
+    res = json.loads(out.out)
+    assert res["method"] == "force-policy" and res["local"] == str(tiny_ckpt)
+    assert res["per_trial"][0]["local"]["calls"] >= 25  # 50 Hz over 0.6 s
+
+
+def test_global_method_runs_sequentially_and_video_is_written(tmp_path, capsys):
+    code, res = _eval(["--task", "flip", "--policy", "scripted-privileged", "--method",
+                       "global", "--trials", "1", "--latency", "0.05", "--max-seconds", "0.8",
+                       "--video", "--out", str(tmp_path), "--json"], capsys)
+    assert code == 0, res
+    assert res["method"] == "global" and "local_authority_fraction" not in res
+    cap = cv2.VideoCapture(res["files"]["videos"][0])
+    n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+    ok, frame = cap.read()
+    cap.release()
+    assert ok and n >= 10 and frame.shape[:2] == (240, 320)
+
+
+@pytest.mark.parametrize(("args", "message"), [
+    (["--method", "force-policy"], "method force-policy needs --local"),
+    (["--local", "/nonexistent/ck"], "no such checkpoint directory"),
+    (["--method", "global", "--executor", "ray"], None),
+    (["--method", "global", "--variant", "no-such-variant"], "no-such-variant"),
+    (["--method", "global", "--push", "1,2"], None),
+])
+def test_eval_errors_are_one_line_exit_2(args, message, capsys, tmp_path):
+    code, err = _eval(["--task", "flip", "--policy", "scripted-privileged", "--trials", "1",
+                       "--max-seconds", "0.2", "--out", str(tmp_path), "--json", *args], capsys)
+    if "--executor" in args:
+        try:
+            import ray  # noqa: F401
+            pytest.skip("ray is installed")
+        except ImportError:
+            message = "needs Ray: pip install 'fp-adapter\\[ray\\]'"
+    if "--push" in args:
+        message = "force"
+    assert code == 2
+    assert len(err.strip().splitlines()) == 1, err
+    assert message is not None and __import__("re").search(message, err), err
+    assert not list(tmp_path.glob("*.json"))
+
+
+@pytest.mark.slow
+def test_ray_executor_gives_the_local_results(tmp_path, capsys):
+    pytest.importorskip("ray")
+    common = ["--task", "flip", "--policy", "scripted-privileged", "--method", "global",
+              "--trials", "2", "--workers", "2", "--latency", "0.05", "--max-seconds", "1.0",
+              "--json"]
+    code, a = _eval([*common, "--executor", "ray", "--out", str(tmp_path / "ray")], capsys)
+    assert code == 0, a
+    code, b = _eval([*common, "--out", str(tmp_path / "local")], capsys)
+    assert code == 0, b
+    assert a["executor"] == "ray" and [t["seed"] for t in a["per_trial"]] == [20000, 20001]
+    for x, y in zip(a["per_trial"], b["per_trial"], strict=True):
+        assert x["max_contact_force_n"] == y["max_contact_force_n"]
