@@ -645,6 +645,9 @@ def bench_local_policy_cmd(ckpt: str | None, steps: int, threads: int, as_json: 
               help="Cap on simulated seconds per trial [default: the task's duration].")
 @click.option("--demos", type=click.Path(exists=True, file_okay=False), default=None,
               help="Demonstrations whose contact-force band the plots and in_band_fraction use.")
+@click.option("--contact-gate", "contact_gate_n", type=click.FloatRange(0.0, 500.0, min_open=True),
+              default=None, help="Router contact gate (N): no force axes while the measured "
+                                 "contact force is below it (opt-in; not in the paper).")
 @click.option("--video", is_flag=True, help="Save an annotated mp4 per trial.")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), default="results",
               show_default=True, help="Results directory (JSON, traces, plots, videos).")
@@ -654,8 +657,8 @@ def eval_cmd(task: str, backend: str, policy: str, policy_name: str | None,
              seed: int, workers: int, executor: str, variant: str, push_force: str | None,
              push_duration: float, push_delay: float, push_trigger: str, push_link: str | None,
              latency_s: float | None, local_latency_s: float | None, image_size: int | None,
-             max_seconds: float | None, demos: str | None, video: bool, out_dir: str,
-             as_json: bool) -> None:
+             max_seconds: float | None, demos: str | None, contact_gate_n: float | None,
+             video: bool, out_dir: str, as_json: bool) -> None:
     """Evaluate METHOD on TASK: stage-wise success over TRIALS held-out seeds, in parallel.
 
     Writes OUT/<task>__<backend>__<method>__<policy>[...].json (keys: task, backend, method,
@@ -687,7 +690,7 @@ def eval_cmd(task: str, backend: str, policy: str, policy_name: str | None,
                     variant=variant, options=parse_options(options), policy_name=policy_name,
                     latency_s=latency_s, local_latency_s=local_latency_s,
                     image_size=image_size, max_seconds=max_seconds, disturbance=disturbance,
-                    demos=demos, video=video)
+                    demos=demos, video=video, contact_gate_n=contact_gate_n)
     bar = None
     if not as_json:
         from tqdm import tqdm

@@ -89,6 +89,7 @@ class EvalSpec:
     demos: str | None = None
     video: bool = False
     threads: int = 1
+    contact_gate_n: float | None = None
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -141,6 +142,8 @@ def result_name(spec: EvalSpec, policy: str, labels: str | None, local_phi: str 
         parts.append(spec.variant)
     if spec.disturbance:
         parts.append("push")
+    if getattr(spec, "contact_gate_n", None):
+        parts.append(f"gate{spec.contact_gate_n:g}N")
     return "__".join(_slug(p) for p in parts)
 
 
@@ -163,7 +166,6 @@ class _Worker:
             find_policy,
             load_local,
             local_summary,
-            pair_phi,
             policy_cameras,
             policy_image_size,
         )
@@ -178,23 +180,22 @@ class _Worker:
         plugin_path = Path(info.path) if info is not None and info.path else None
         self.ctx = PolicyContext(task, spec.backend, dict(spec.options), self.feed, plugin_path,
                                  spec.seed)
-        self.policy = cand.build(self.ctx)
         self.cand = cand
-        cameras = policy_cameras(self.policy, cand.source, cand.label)
-        size = policy_image_size(_SizeReq(spec.image_size), self.policy, cand.source, cand.label)
         self.local, self.local_info, self._local_cfg = None, {}, None
         if spec.local is not None:
-            self.local, cfg = load_local(spec.local, threads=spec.threads)
-            self.local_info = local_summary(spec.local, cfg)
-            self._local_cfg = cfg
-            pair_phi(self.policy, cfg)
-            if cameras is not None and self.local.camera not in cameras:
-                cameras = (*cameras, self.local.camera)
+            self.local, self._local_cfg = load_local(spec.local, threads=spec.threads)
+            self.local_info = local_summary(spec.local, self._local_cfg)
+        self._build_policy(spec.seed)
+        cameras = policy_cameras(self.policy, cand.source, cand.label)
+        size = policy_image_size(_SizeReq(spec.image_size), self.policy, cand.source, cand.label)
+        if self.local is not None and cameras is not None and self.local.camera not in cameras:
+            cameras = (*cameras, self.local.camera)
         self.config = RolloutConfig(
             task=task, backend=spec.backend, trials=spec.trials, seed=spec.seed,
             latency_s=spec.latency_s, image_size=size, cameras=cameras,
             max_duration_s=spec.max_seconds, method=spec.method,
-            local_latency_s=spec.local_latency_s, variant=spec.variant, trace=True)
+            local_latency_s=spec.local_latency_s, variant=spec.variant, trace=True,
+            contact_gate_n=spec.contact_gate_n)
         self.env = make_env(task, spec.backend, size, cameras, pm, spec.variant)
         if spec.video:
             self.env.cameras = (*self.env.cameras, _video_camera())
@@ -217,11 +218,8 @@ class _Worker:
         import torch
 
         from fp_adapter.rollout import run_trial
-        from fp_adapter.wrap import pair_phi
 
-        self.policy = self.cand.build(dataclasses.replace(self.ctx, seed=seed))
-        if self._local_cfg is not None:
-            pair_phi(self.policy, self._local_cfg)
+        self._build_policy(seed)
         torch.manual_seed(seed)
         np.random.seed(seed % 2**32)
         frames: list[np.ndarray] | None = [] if self.spec.video else None
@@ -230,6 +228,15 @@ class _Worker:
         if frames is not None:
             res["video_frames"] = np.stack(frames) if frames else np.zeros((0, 1, 1, 3), np.uint8)
         return res
+
+    def _build_policy(self, seed: int) -> None:
+        """(Re)build the global policy with ``seed`` in its context, paired with the local
+        policy's phi source."""
+        from fp_adapter.wrap import pair_phi
+
+        self.policy = self.cand.build(dataclasses.replace(self.ctx, seed=seed))
+        if self._local_cfg is not None:
+            pair_phi(self.policy, self._local_cfg)
 
     def close(self) -> None:
         self.env.close()
@@ -256,7 +263,7 @@ class _VideoTap:
         self._t = -math.inf
 
     def __call__(self, env: Any, reading: Any, out: Any) -> None:
-        fr = env._images.get(VIDEO_CAMERA)
+        fr = env.latest_image(VIDEO_CAMERA)
         if fr is None or fr.t <= self._t:
             return
         self._t = fr.t
@@ -385,11 +392,23 @@ def run_eval(spec: EvalSpec, on_trial: Callable[[dict], None] | None = None) -> 
     res.update({k: info.get(k) for k in ("local", "local_labels", "local_train_backend",
                                          "local_phi")})
     res.update({"plugin": info["plugin"], "validation": info["validation"],
-                "disturbance": spec.disturbance, "workers": spec.workers,
+                "disturbance": _effective_disturbance(spec.disturbance),
+                "contact_gate_n": spec.contact_gate_n,
+                "workers": spec.workers,
                 "executor": spec.executor})
     if spec.demos is not None:
         _add_band(res, spec.demos)
     return res
+
+
+def _effective_disturbance(d: dict | None) -> dict | None:
+    """The push as applied: every field of ``sims.env.Disturbance``, defaults filled in."""
+    if not d:
+        return None
+    from sims.env import Disturbance
+
+    return {k: list(v) if isinstance(v, tuple) else v
+            for k, v in dataclasses.asdict(Disturbance(**d)).items()}
 
 
 def _add_band(res: dict, demos: str) -> None:
@@ -418,7 +437,7 @@ def write_results(res: dict, out_dir: str | os.PathLike, command: str | None = N
     out = Path(out_dir)
     labels = res.get("local_labels")
     spec_like = _NameSpec(res["task"], res["backend"], res["method"], res["variant"],
-                          res.get("disturbance"))
+                          res.get("disturbance"), res.get("contact_gate_n"))
     name = result_name(spec_like, res["policy"], labels, res.get("local_phi"),  # type: ignore[arg-type]
                        res.get("local_train_backend"))
     res["name"] = name
@@ -467,6 +486,7 @@ class _NameSpec:
     method: str
     variant: str
     disturbance: dict | None
+    contact_gate_n: float | None = None
 
 
 def _write_json_atomic(path: Path, obj: Any) -> None:

@@ -268,6 +268,7 @@ class Group:
     labels: str | None
     train_backend: str | None
     phi: str | None
+    gate_n: float | None
     variant: str
     disturbance: dict | None
     stage_names: tuple[str, ...]
@@ -314,8 +315,9 @@ class Group:
 
 
 def _group_key(r: Mapping[str, Any]) -> tuple:
+    phi = r.get("local_phi") or ("derived" if r["method"] == "force-policy" else None)
     return (r["task"], r["backend"], r["method"], r["policy"], r["privileged"], r["local_labels"],
-            r["local_train_backend"], r.get("local_phi"), r["variant"],
+            r["local_train_backend"], phi, r.get("contact_gate_n"), r["variant"],
             json.dumps(r["disturbance"], sort_keys=True))
 
 
@@ -340,7 +342,9 @@ def group_results(results: Sequence[Mapping[str, Any]]) -> list[Group]:
             g = groups[key] = Group(
                 task=r["task"], backend=r["backend"], method=r["method"], policy=r["policy"],
                 privileged=r["privileged"], labels=r["local_labels"],
-                train_backend=r["local_train_backend"], phi=r.get("local_phi"),
+                train_backend=r["local_train_backend"],
+                phi=r.get("local_phi") or ("derived" if r["method"] == "force-policy" else None),
+                gate_n=r.get("contact_gate_n"),
                 variant=r["variant"],
                 disturbance=r["disturbance"], stage_names=names)
         g.trials.extend(r["per_trial"])
@@ -376,6 +380,8 @@ def _method_title(g: Group) -> str:
     t = METHOD_TITLES[g.method]
     if g.phi not in (None, "derived"):
         t = f"{t} (φ of {g.phi})"
+    if g.gate_n:
+        t = f"{t} (contact gate {g.gate_n:g} N)"
     return t if g.labels in REFERENCE_LABELS else f"{t} ({g.labels} labels)"
 
 
@@ -405,7 +411,7 @@ def _label_rank(labels: str | None) -> tuple[int, str]:
 def _row_key(g: Group) -> tuple:
     """Sort/identity key of a table row: method order, policy, labels, backend."""
     return (METHODS.index(g.method), g.policy, g.privileged, _label_rank(g.labels),
-            g.train_backend or "", g.backend)
+            g.phi or "derived", g.gate_n or 0.0, g.train_backend or "", g.backend)
 
 
 def _describe_disturbance(d: Mapping[str, Any]) -> str:
@@ -468,7 +474,8 @@ def _rows_by(groups: Sequence[Group], key: Callable[[Group], tuple]) -> list[lis
 
 
 def _method_row(g: Group) -> tuple:
-    return (g.method, g.policy, g.privileged, g.labels, g.backend)
+    return (g.method, g.policy, g.privileged, g.labels, g.phi or "derived", g.gate_n or 0.0,
+            g.backend)
 
 
 def _by_task(row: Sequence[Group]) -> dict[str, Group]:

@@ -46,6 +46,7 @@ import numpy as np
 
 from fp_adapter.hybrid_controller import CommandRejected, ControllerFault
 from fp_adapter.robot_interface import SimRobot
+from fp_adapter.router import RouterConfig
 from fp_adapter.scheduler import Observation, Scheduler, SchedulerConfig, SimulatedRunner
 
 __all__ = [
@@ -105,12 +106,14 @@ class RolloutConfig:
     local_latency_s: float | None = None
     variant: str = "default"
     trace: bool = False
+    contact_gate_n: float | None = None
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
             raise ValueError(f"unknown method {self.method!r}; methods are {', '.join(METHODS)}")
         if self.scheduler is None:
-            object.__setattr__(self, "scheduler", scheduler_config(self.method))
+            object.__setattr__(self, "scheduler",
+                               scheduler_config(self.method, self.contact_gate_n))
         if self.local_latency_s is not None and not (math.isfinite(self.local_latency_s)
                                                      and self.local_latency_s >= 0):
             raise ValueError(f"local_latency_s must be finite and >= 0 s, got "
@@ -124,13 +127,14 @@ class RolloutConfig:
             raise ValueError(f"max_duration_s must be > 0 s, got {self.max_duration_s}")
 
 
-def scheduler_config(method: str) -> SchedulerConfig:
+def scheduler_config(method: str, contact_gate_n: float | None = None) -> SchedulerConfig:
     """The execution layer of ``method``: ``global`` plays whole chunks after blocking inference
     with linear interpolation; the others use the scheduler's defaults (DTW, ruckig). The DTW
-    time is fixed at 1 ms so that simulated runs are reproducible."""
+    time is fixed at 1 ms so that simulated runs are reproducible. ``contact_gate_n``: the
+    router's opt-in contact gate (N; :class:`~fp_adapter.router.RouterConfig`)."""
     if method == "global":
         return SchedulerConfig(mode="sequential", interpolation="linear", dtw_time=1e-3)
-    return SchedulerConfig(dtw_time=1e-3)
+    return SchedulerConfig(dtw_time=1e-3, router=RouterConfig(contact_gate_n=contact_gate_n))
 
 
 class PrivilegedFeed:

@@ -9,8 +9,11 @@ one ~0.5 s debounce, here engage and release have their own times). The local po
 while any axis is force-controlled. A missing or stale local output counts as "below threshold", so
 a silent local policy hands authority back to the global one after ``release_s``.
 
-The router never looks at the measured wrench: an unintended contact that the local policy does not
-flag in its mask leaves authority with the global policy, as the paper intends. Releasing authority
+By default the router never looks at the measured wrench: an unintended contact that the local
+policy does not flag in its mask leaves authority with the global policy, as the paper intends.
+``contact_gate_n`` (opt-in, not in the paper) additionally treats the mask as all zero while the
+measured contact force is below that many newtons, so a mask that fires in free space engages
+nothing and an engagement without contact is released after ``release_s``. Releasing authority
 clears every force axis (the authors' code left this as a TODO); the scheduler makes the pose target
 continuous across both kinds of switch.
 """
@@ -32,12 +35,15 @@ _NO_AXES = (False,) * 6
 @dataclass(frozen=True)
 class RouterConfig:
     """``threshold_on`` / ``threshold_off``: mask probabilities (0..1) to engage / release an axis;
-    ``engage_s`` / ``release_s``: how long (s) the probability must stay beyond them."""
+    ``engage_s`` / ``release_s``: how long (s) the probability must stay beyond them;
+    ``contact_gate_n``: None (the paper's router) or the contact-force norm (N) below which the
+    mask counts as all zero (module docstring)."""
 
     threshold_on: float = 0.5
     threshold_off: float = 0.5
     engage_s: float = 0.2
     release_s: float = 0.5
+    contact_gate_n: float | None = None
 
     def __post_init__(self) -> None:
         if not (0.0 < self.threshold_off <= self.threshold_on < 1.0):
@@ -46,6 +52,9 @@ class RouterConfig:
         if not (self.engage_s >= 0.0 and self.release_s >= 0.0
                 and math.isfinite(self.engage_s) and math.isfinite(self.release_s)):
             raise ValueError("engage_s and release_s must be finite and >= 0 s")
+        if self.contact_gate_n is not None and not (math.isfinite(self.contact_gate_n)
+                                                    and self.contact_gate_n > 0):
+            raise ValueError(f"contact_gate_n must be None or > 0 N, got {self.contact_gate_n}")
 
 
 @dataclass(frozen=True)
@@ -78,11 +87,15 @@ class Router:
     def force_axes(self) -> tuple[bool, ...]:
         return tuple(bool(x) for x in self._engaged) if self.authority == LOCAL else _NO_AXES
 
-    def update(self, t: float, mask_prob: np.ndarray | None) -> RouterDecision:
+    def update(self, t: float, mask_prob: np.ndarray | None,
+               contact_n: float | None = None) -> RouterDecision:
         """Feed the mask probabilities (6,) of the latest valid local output at time ``t`` (s), or
-        ``None`` when there is none (treated as all zero)."""
+        ``None`` when there is none (treated as all zero), and the measured contact-force norm
+        ``contact_n`` (N; used only with ``contact_gate_n``)."""
         c = self.config
-        p = np.zeros(6) if mask_prob is None else np.asarray(mask_prob, dtype=float)
+        gated = (c.contact_gate_n is not None and contact_n is not None
+                 and contact_n < c.contact_gate_n)
+        p = np.zeros(6) if mask_prob is None or gated else np.asarray(mask_prob, dtype=float)
         if p.shape != (6,) or not np.all(np.isfinite(p)):
             p = np.zeros(6)
         for i in range(6):

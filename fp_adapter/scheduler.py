@@ -587,7 +587,9 @@ class Scheduler:
             self._t_local_seen = g
         fresh = self._local is not None and g - self._t_local_seen <= c.local_timeout_s + 1e-9
         prev_axes = self.router.force_axes
-        dec = self.router.update(g, self._local.mask_prob if fresh else None)
+        with self._lock:
+            f_meas = None if self._fb is None else float(np.linalg.norm(self._fb[3][:3]))
+        dec = self.router.update(g, self._local.mask_prob if fresh else None, f_meas)
         if dec.switched is not None:
             self._count("router_switches")
             self._event(g, "router", f"{dec.switched}: authority {dec.authority}, force axes "

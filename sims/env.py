@@ -318,6 +318,11 @@ class TaskEnv:
                     self.recorder.add_stage(self.task.tracker.times.get(name, self.be.t), label)
         self._stage_seen = now
 
+    def latest_image(self, camera: str):
+        """The latest rendered frame of ``camera`` (a ``CameraFrame``), or None before its first
+        render or for a camera this env does not render."""
+        return self._images.get(camera)
+
     def _obs(self) -> dict:
         st, m = self.state, self.model
         m_p, m_R = m.p.copy(), m.R.copy()

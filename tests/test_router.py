@@ -79,3 +79,18 @@ def test_config_is_validated():
         RouterConfig(engage_s=-0.1)
     with pytest.raises(ValueError):
         RouterConfig(release_s=float("inf"))
+
+
+def test_contact_gate_blocks_engagement_without_contact_and_releases_on_loss():
+    from fp_adapter.router import Router, RouterConfig
+
+    r = Router(RouterConfig(engage_s=0.0, release_s=0.1, contact_gate_n=1.0))
+    on = np.array([0, 0, 0.9, 0, 0, 0])
+    assert r.update(0.0, on, contact_n=0.2).authority == "global"  # mask fires in free space
+    assert r.update(0.02, on, contact_n=3.0).authority == "local"  # contact: engage
+    assert r.update(0.04, on, contact_n=0.1).authority == "local"  # debounced
+    assert r.update(0.16, on, contact_n=0.1).authority == "global"  # released after release_s
+    plain = Router(RouterConfig(engage_s=0.0))
+    assert plain.update(0.0, on, contact_n=0.0).authority == "local"  # default: mask only
+    with pytest.raises(ValueError, match="contact_gate_n"):
+        RouterConfig(contact_gate_n=0.0)
