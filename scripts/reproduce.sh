@@ -79,6 +79,13 @@ for t in plug scrape-easy scrape-hard; do
   done
   ev --task "$t" --policy scripted-privileged --local "$W/ck/$t" --trials 10 --demos "$W/demos/$t"
 done
+# the opt-in router contact gate (not in the paper)
+ev --task flip --policy vision-global --local "$W/ck/flip-vision" --trials 20 --contact-gate 1.0 \
+  --demos "$W/demos/push-and-flip"
+for t in scrape-easy scrape-hard; do
+  ev --task "$t" --policy scripted-privileged --local "$W/ck/$t" --trials 10 --contact-gate 1.0 \
+    --demos "$W/demos/$t"
+done
 # IF-recovery ablation: wrench-only labels
 ev --task scrape-hard --policy scripted-privileged --local "$W/ck/scrape-hard-wrench" --trials 10
 # contact robustness: a 20 N sideways push on the forearm 0.5 s after contact, for 0.5 s

@@ -111,6 +111,17 @@ def test_demos_band_gives_in_band_fractions(tmp_path, capsys):
     assert f is None or 0.0 <= f <= 1.0
 
 
+def test_contact_gate_is_recorded_and_named(tiny_ckpt, tmp_path, capsys):
+    code, res = _eval(["--task", "flip", "--policy", "scripted-privileged", "--local",
+                       str(tiny_ckpt), "--trials", "1", "--latency", "0.05", "--max-seconds", "0.6",
+                       "--contact-gate", "1.0", "--out", str(tmp_path), "--json"], capsys)
+    assert code == 0, res
+    assert res["contact_gate_n"] == 1.0
+    assert Path(res["files"]["result"]).name.endswith("__gate1N.json")
+    # in free space the gate keeps every force axis off, whatever the untrained mask says
+    assert res["local_authority_fraction"] == 0.0
+
+
 def test_wrap_runs_the_local_policy(tiny_ckpt, capsys):
     code = main(["wrap", "plugins/scripted_global.py", "--task", "flip", "--local",
                  str(tiny_ckpt), "--max-seconds", "0.6", "--latency", "0.05", "--json"])
