@@ -279,11 +279,25 @@ _STATE: dict[str, Any] = {}
 
 
 def _init_worker(spec: EvalSpec) -> None:
-    _STATE["worker"] = _Worker(spec)
+    # An initializer that raises only breaks the pool ("terminated abruptly"): keep the error and
+    # raise it from the first job instead, so the user sees what is wrong.
+    try:
+        _STATE["worker"] = _Worker(spec)
+    except Exception as exc:  # noqa: BLE001 - re-raised by _worker()
+        _STATE["error"] = exc
+
+
+def _worker() -> _Worker:
+    exc = _STATE.get("error")
+    if exc is not None:
+        kind = ValueError if isinstance(exc, ValueError) else (
+            FileNotFoundError if isinstance(exc, FileNotFoundError) else RuntimeError)
+        raise kind(str(exc))  # a plain type: custom exceptions may not unpickle in the parent
+    return _STATE["worker"]
 
 
 def _run_seed(seed: int) -> dict:
-    return _STATE["worker"].run(seed)
+    return _worker().run(seed)
 
 
 def _info_of(w: _Worker) -> dict:
@@ -293,7 +307,7 @@ def _info_of(w: _Worker) -> dict:
 
 
 def _worker_info(_: int) -> dict:
-    return _info_of(_STATE["worker"])
+    return _info_of(_worker())
 
 
 # -- executors ----------------------------------------------------------------------------------

@@ -150,6 +150,8 @@ def test_global_method_runs_sequentially_and_video_is_written(tmp_path, capsys):
     (["--local", "/nonexistent/ck"], "no such checkpoint directory"),
     (["--method", "global", "--executor", "ray"], None),
     (["--method", "global", "--variant", "no-such-variant"], "no-such-variant"),
+    (["--method", "global", "--variant", "no-such-variant", "--workers", "2", "--trials", "2"],
+     "no-such-variant"),
     (["--method", "global", "--push", "1,2"], None),
 ])
 def test_eval_errors_are_one_line_exit_2(args, message, capsys, tmp_path):
