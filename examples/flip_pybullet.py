@@ -64,6 +64,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--local", default=None, help=f"local-policy checkpoint [default: {SHIPPED}]")
     ap.add_argument("--train", action="store_true",
                     help="collect demos and train a local policy here first (a few minutes)")
+    ap.add_argument("--train-episodes", type=int, default=16, help="demos for --train")
+    ap.add_argument("--train-epochs", type=int, default=4, help="epochs for --train")
     ap.add_argument("--trials", type=int, default=1)
     ap.add_argument("--seed", type=int, default=20000, help="held-out layout seeds from here")
     ap.add_argument("--workers", type=int, default=1)
@@ -80,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
 
     t0 = time.perf_counter()
     if args.train:
-        local = train_local(Path(args.out) / "train")
+        local = train_local(Path(args.out) / "train", args.train_episodes, args.train_epochs)
     else:
         local = Path(args.local) if args.local else SHIPPED
     if not (local / "config.json").is_file():

@@ -8,6 +8,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -30,3 +32,14 @@ def test_flip_example_says_what_to_do_without_a_checkpoint(tmp_path):
     r = subprocess.run([sys.executable, str(ROOT / "examples" / "flip_pybullet.py"), "--local",
                         str(tmp_path / "none")], capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "run with --train" in r.stderr
+
+
+@pytest.mark.slow
+def test_flip_example_trains_its_own_local_policy(tmp_path):
+    r = subprocess.run([sys.executable, str(ROOT / "examples" / "flip_pybullet.py"), "--train",
+                        "--train-episodes", "3", "--train-epochs", "1", "--json", "--out",
+                        str(tmp_path)], capture_output=True, text=True, timeout=1200)
+    assert r.returncode == 0, r.stderr[-2000:]
+    res = json.loads(r.stdout.strip().splitlines()[-1])
+    assert res["local"] == str(tmp_path / "train" / "local_ck") and res["local_phi"] == "derived"
+    assert (tmp_path / "train" / "demos" / "episode_000000.h5").is_file()
