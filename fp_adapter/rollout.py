@@ -218,13 +218,11 @@ class _Trace:
     """50 Hz samples of a trial: time (s), measured wrench (6,) (robot on environment, about the
     TCP, world axes), TCP pose (7,) and the authority (1: local) of the execution step."""
 
-    def __init__(self, every: int) -> None:
-        self.every = max(int(every), 1)
+    def __init__(self) -> None:
         self.rows: list[tuple] = []
 
-    def add(self, k: int, t: float, tcp_pose: np.ndarray, wrench: np.ndarray, local: bool) -> None:
-        if k % self.every == 0:
-            self.rows.append((t, wrench.copy(), tcp_pose.copy(), local))
+    def add(self, t: float, tcp_pose: np.ndarray, wrench: np.ndarray, local: bool) -> None:
+        self.rows.append((t, wrench.copy(), tcp_pose.copy(), local))
 
     def arrays(self) -> dict[str, np.ndarray]:
         if not self.rows:
@@ -267,20 +265,20 @@ def run_trial(policy: Any, env: Any, seed: int, config: RolloutConfig,
     messages: list[str] = []
     fault = None
     per_exec = int(round(c.dt_exec / c.dt_control))
-    trace = _Trace(per_exec) if config.trace else None
+    trace = _Trace() if config.trace else None
     local_steps = steps = 0
     k = 0
     try:
         while True:
             r = robot.read()
             out = sched.tick(r.t, r.tcp_pose, r.tcp_twist, r.wrench)
-            if k % per_exec == 0:
+            if k % per_exec == 0:  # the 50 Hz execution steps
                 steps += 1
                 local_steps += out.authority == "local"
+                if trace is not None:
+                    trace.add(r.t, r.tcp_pose, r.wrench, out.authority == "local")
                 if on_step is not None:
                     on_step(env, r, out)
-            if trace is not None:
-                trace.add(k, r.t, r.tcp_pose, r.wrench, out.authority == "local")
             k += 1
             runner.poll(r.t)
             try:

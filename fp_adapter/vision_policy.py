@@ -37,6 +37,9 @@ from pathlib import Path
 
 import numpy as np
 
+# One error type and one atomic writer for both kinds of checkpoint ("path: field: reason").
+from fp_adapter.local_checkpoint import CheckpointError, atomic_write
+
 __all__ = [
     "CHECKPOINT_FORMAT",
     "VisionPolicyConfig",
@@ -56,13 +59,6 @@ CHECKPOINT_VERSION = 1
 WEIGHTS_FILE = "model.pt"
 CONFIG_FILE = "config.json"
 
-
-class CheckpointError(ValueError):
-    """A checkpoint that cannot be used; the message names the file and the field."""
-
-    def __init__(self, path: str | os.PathLike, fld: str, reason: str) -> None:
-        super().__init__(f"{path}: {fld}: {reason}")
-        self.path, self.field, self.reason = str(path), fld, reason
 
 
 @dataclass(frozen=True)
@@ -219,27 +215,6 @@ def build_dataset(paths: list[Path], horizon: int, dt: float, size: int,
 
 
 # -- checkpoint -----------------------------------------------------------------------------------
-def _atomic_write(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    try:
-        fd = os.open(path.parent, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
 def save_checkpoint(out_dir: str | os.PathLike, model, cfg: VisionPolicyConfig,
                     extra: dict | None = None) -> Path:
     """Write ``model.pt`` then ``config.json`` (with the weights' SHA-256) atomically into
@@ -250,11 +225,11 @@ def save_checkpoint(out_dir: str | os.PathLike, model, cfg: VisionPolicyConfig,
     buf = io.BytesIO()
     torch.save({k: v.detach().cpu() for k, v in model.state_dict().items()}, buf)
     data = buf.getvalue()
-    _atomic_write(out / WEIGHTS_FILE, data)
+    atomic_write(out / WEIGHTS_FILE, data)
     conf = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "weights": WEIGHTS_FILE,
             "weights_sha256": hashlib.sha256(data).hexdigest(), "config": asdict(cfg),
             **(extra or {})}
-    _atomic_write(out / CONFIG_FILE, (json.dumps(conf, indent=1) + "\n").encode())
+    atomic_write(out / CONFIG_FILE, (json.dumps(conf, indent=1) + "\n").encode())
     return out
 
 

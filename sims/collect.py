@@ -38,7 +38,7 @@ def collect_episode(task_name: str, backend: str, seed: int, path: str | Path,
             "power_source_prior": dict(task.power_source_prior),
             "stage_names": list(task.stages), "half_credit": list(task.half_credit),
             "expert": type(expert).__name__, "fp_adapter_version": __version__}
-    params = task.sample(np.random.default_rng(seed))  # what env.reset(seed) would draw
+    params = task.draw(np.random.default_rng(seed))  # what env.reset(seed) would draw
     writer = EpisodeWriter(path, {**meta, "parameters": params})
     try:
         obs, info = env.reset(seed=seed, params=params, recorder=writer)

@@ -230,19 +230,13 @@ class StateLog(EventLog):
 def test_a_push_after_first_contact_and_the_expert_still_flips():
     """The robustness experiment in small: 20 N sideways on the forearm for 0.5 s, 0.5 s after the
     finger first touches the box (the trigger reads the same F/T force the recorder gets)."""
-    from sims.experts import make_expert
+    from sims.experts import run_expert
 
     env = TaskEnv(make_task("push-and-flip"), "pybullet", render=False,
                   disturbance=Disturbance((0.0, 20.0, 0.0), 0.5))
     log = StateLog()
     try:
-        obs, info = env.reset(seed=0, recorder=log)
-        expert = make_expert("push-and-flip")
-        expert.reset(env, np.random.default_rng(10**6))
-        while True:
-            obs, _, terminated, truncated, info = env.step(expert.act(obs, info))
-            if terminated or truncated:
-                break
+        _, info = run_expert(env, 0, recorder=log)
         assert info["success"], (info["stages"], env.faults)
         forces = np.array(log.forces)
         t_contact = forces[np.argmax(forces[:, 1] > 2.0), 0]

@@ -15,6 +15,7 @@ from fp_adapter.demonstrations import inspect_dir, list_episodes, load_episode
 from sims.collect import collect
 from sims.env import TaskEnv
 from sims.experts import EXPERTS, make_expert
+from sims.experts import run_expert as run_expert_episode
 from sims.tasks import TASKS, make_task
 from sims.tasks.base import StageTracker
 from sims.tasks.plug import K_LATCH, LATCH
@@ -22,15 +23,8 @@ from sims.tasks.plug import K_LATCH, LATCH
 
 def run_expert(task_name: str, backend: str, seed: int, render: bool = False):
     env = TaskEnv(make_task(task_name), backend, render=render)
-    obs, info = env.reset(seed=seed)
-    expert = make_expert(task_name)
-    expert.reset(env, np.random.default_rng(seed + 10**6))
     forces = []
-    while True:
-        obs, _, terminated, truncated, info = env.step(expert.act(obs, info))
-        forces.append(obs["wrench"][:3].copy())
-        if terminated or truncated:
-            break
+    _, info = run_expert_episode(env, seed, on_step=lambda obs: forces.append(obs["wrench"][:3].copy()))
     metrics = env.task.metrics(env.be)
     faults = list(env.faults)
     env.close()

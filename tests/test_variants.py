@@ -10,7 +10,7 @@ import pytest
 
 from fp_adapter.spatial import axis_angle_to_matrix, matrix_to_quat, pose7_split, quat_to_matrix
 from sims.env import TaskEnv
-from sims.experts import make_expert
+from sims.experts import run_expert
 from sims.experts.base import motion
 from sims.scenes import make_backend
 from sims.tasks import make_task
@@ -195,13 +195,7 @@ def test_expert_flips_the_cylinder_on_pybullet():
     task.set_variant("cylinder")
     env = TaskEnv(task, "pybullet", render=False)
     try:
-        obs, info = env.reset(seed=0)
-        expert = make_expert("push-and-flip")
-        expert.reset(env, np.random.default_rng(10**6))
-        while True:
-            obs, _, terminated, truncated, info = env.step(expert.act(obs, info))
-            if terminated or truncated:
-                break
+        _, info = run_expert(env, 0)
         assert info["success"], (info["stages"], env.faults)
         assert not env.faults
         assert env.task.metrics(env.be)["max_tilt_deg"] > 75.0

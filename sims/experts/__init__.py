@@ -17,4 +17,22 @@ def make_expert(task_name: str) -> Expert:
         raise ValueError(f"no scripted expert for task {task_name!r}; have {sorted(EXPERTS)}") from None
 
 
-__all__ = ["EXPERTS", "Expert", "MinJerk", "make_expert"]
+def run_expert(env, seed: int, recorder=None, on_step=None) -> tuple[dict, dict]:
+    """One episode of ``env``'s task with its scripted expert: ``env.reset(seed)`` (with
+    ``recorder``), the expert seeded with ``seed + 10**6`` (the collection's operator seed), steps
+    until the env terminates or truncates; ``on_step(obs)`` after every step. Returns the last
+    ``(obs, info)``; the caller closes ``env``."""
+    import numpy as np
+
+    obs, info = env.reset(seed=seed, recorder=recorder)
+    expert = make_expert(env.task.name)
+    expert.reset(env, np.random.default_rng(seed + 10**6))
+    while True:
+        obs, _, terminated, truncated, info = env.step(expert.act(obs, info))
+        if on_step is not None:
+            on_step(obs)
+        if terminated or truncated:
+            return obs, info
+
+
+__all__ = ["EXPERTS", "Expert", "MinJerk", "make_expert", "run_expert"]
