@@ -9,18 +9,47 @@ for a tick.
 Control law, at every tick, with the force-control frame ``F`` (rotation ``R_F`` in the world, origin
 at the TCP), selection ``S = diag(force_axes)`` in ``F`` and ``T = blockdiag(R_F, R_F)``::
 
+    (x_r, xi_r, a_r) = reference(x_d, xi_d, a_d)          (bounded reference, below)
     P_f = T S T^T,  P_m = I - P_f                         (world-axes projectors)
-    F_m = clip_F( K e + D (xi_d - xi) ) + Lambda a_d       (impedance, motion axes)
+    F_m = clip_F( K e + D (xi_r - xi) ) + Lambda a_r       (impedance, motion axes)
     F_f = T S ( w_r + k_p (w_r - w) + k_i int(w_r - w) - D_f xi_F - c(xi_F) )   (force axes)
-    tau = J^T (P_m F_m + F_f) + h(q, dq) + N^T tau_0
+    tau = J^T (P_m F_m + F_f) + h(q, dq) + N^T tau_0 - B(dq)
 
-``e`` = pose error (position, rotation vector) in world axes; ``K``, ``D`` the Cartesian impedance,
-given in TCP axes, with ``D = 2 zeta sqrt(K Lambda_ii)``; ``Lambda`` the operational-space inertia;
-``w`` the F/T reading (robot on environment, about the TCP, world axes) after a first-order low-pass;
-``w_r`` the slew-limited reference; ``c`` the velocity cap on force axes (contact-loss protection);
-``N^T = I - J^T Lambda J M^-1`` the dynamically consistent null-space projector of the posture
-torque ``tau_0``. ``clip_F`` limits the motion wrench, in ``F`` axes, to the max contact wrench
-(Flexiv's semantics for motion axes).
+``e`` = pose error of the TCP against the *reference* ``x_r`` (position, rotation vector) in world
+axes; ``K``, ``D`` the Cartesian impedance, given in TCP axes, with ``D = 2 zeta sqrt(K Lambda_ii)``;
+``Lambda`` the operational-space inertia; ``w`` the F/T reading (robot on environment, about the
+TCP, world axes) after a first-order low-pass; ``w_r`` the slew-limited reference; ``c`` the
+velocity cap on force axes (contact-loss protection); ``N^T = I - J^T Lambda J M^-1`` the
+dynamically consistent null-space projector of the posture torque ``tau_0``. ``clip_F`` limits the
+motion wrench, in ``F`` axes, to the max contact wrench (Flexiv's semantics for motion axes).
+
+**Bounded reference** (what Flexiv's and libfranka's controllers do with a streamed target): the
+impedance never tracks the commanded pose ``x_d`` (with its feed-forward twist ``xi_d`` and
+acceleration ``a_d``) directly but a reference ``(x_r, xi_r, a_r)`` that follows it with its speed
+and acceleration bounded, translation and rotation each by its own norm limit
+(``ControllerLimits.max_speed`` / ``max_accel``). Per 3-D block, with ``e_r = x_r - x_d`` (rotation
+vector of ``R_r R_d^T`` for the orientation)::
+
+    s(e)  = k_p |e|                                  for |e| <= a_b / k_p^2     (linear region)
+          = sqrt(2 a_b (|e| - a_b / (2 k_p^2)))      beyond                     (braking curve)
+    v*    = clip_|.|( xi_d - s(e) e / |e|,  v_max )
+    a_r   = clip_|.|( a_d + k_v (v* - xi_r),  a_max ),   xi_r <- clip_|.|(xi_r + a_r dt, v_max)
+
+``a_b = brake_fraction * a_max`` (the braking curve leaves room for the velocity loop's lag) and
+``k_v = 4 k_p`` (critically damped in the linear region, natural frequency
+``ControllerSettings.reference_bandwidth = 2 k_p``). A target that moves within the limits with a
+consistent twist is tracked exactly; a jump of any size becomes a trapezoidal move of at most
+``v_max``. Along force-controlled axes the reference follows the measured pose and twist (so
+releasing a force axis starts from where the TCP is, with no snap) and its acceleration there is
+zero. The reference restarts from the measured pose and twist on the first tick after
+:meth:`~HybridForcePositionController.reset`, after a fault latches and after ``clear_fault()``.
+
+**Joint speeds** (URDF velocity limits ``dq_max_i``, ``RobotModel.dq_max``). A governor scales the
+reference's speed limits by ``g = clip(min_i (dq_max_i - |dq_i|) / ((1 - joint_speed_onset)
+dq_max_i), 0, 1)``, so a path through a poorly conditioned posture slows the reference itself
+instead of letting it run away from the TCP; the barrier ``B_i = joint_speed_gain / (M^-1)_ii *
+(|dq_i| - joint_barrier_onset dq_max_i) sign(dq_i)`` (zero below that onset) is the backstop: the
+excess decays at the rate ``joint_speed_gain`` (1/s) whatever the joint's inertia.
 
 The integrator of a force axis is frozen while that axis is out of contact (``|w| <
 contact_threshold``) and clamped (anti-windup); at touch-down the reference restarts from the
@@ -29,10 +58,14 @@ in the feasibility probe: SIM_NOTES.md).
 
 **Faults.** A command that is malformed, non-finite or out of the :class:`ControllerLimits` raises
 :class:`CommandRejected`, naming the field; the controller keeps executing the last accepted
-command. A filtered contact wrench beyond ``fault_ratio * max_contact_wrench`` on any axis, a
-non-finite F/T reading (the last finite one is used instead) or a non-finite torque latches a
-fault: force axes are released, the pose target becomes the pose at the
-fault, stiffness drops to ``fault_stiffness_scale`` of the command's, and commands are refused with
+command. ``set_command`` re-checks the finiteness of every field (a frozen command's arrays can
+still be made writeable and changed after validation), and every tick the compiled law checks the
+installed command, the joint state and the F/T reading before anything enters a filter. A filtered
+contact wrench beyond ``fault_ratio * max_contact_wrench`` on any axis, a non-finite F/T reading
+(the filter keeps its last finite value; before the first finite reading it reads zero and is
+seeded by that reading), a non-finite joint state or installed command, or a non-finite torque
+latches a fault: force axes are released, the pose target becomes the pose at the fault,
+stiffness drops to ``fault_stiffness_scale`` of the command's, and commands are refused with
 :class:`ControllerFault` until :meth:`HybridForcePositionController.clear_fault`.
 """
 
@@ -44,6 +77,14 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit
 
+from fp_adapter.controller_kernels import (
+    _mmt3,
+    _mtv,
+    _mv,
+    _reference_step,
+    _rotvec,
+    _spd_inverse,
+)
 from fp_adapter.robot_model import RobotModel
 from fp_adapter.spatial import pose7_split, quat_normalize, quat_to_matrix, rotvec_to_matrix
 
@@ -165,18 +206,44 @@ class MotionForceCommand:
 
 @dataclass(frozen=True)
 class ControllerLimits:
-    """Robot-specific bounds a command must respect (checked in ``set_command``)."""
+    """Robot-specific bounds: commands are checked against them in ``set_command``, and the motion
+    the controller produces stays within ``max_speed`` / ``max_accel`` whatever the command asks.
+
+    * ``workspace_min`` / ``workspace_max``: box of allowed TCP targets (m, world).
+    * ``max_stiffness``: (N/m x3, N*m/rad x3); ``max_wrench``: (N x3, N*m x3).
+    * ``max_speed``: (m/s, rad/s) norm limits of the TCP's linear and angular speed: of a command's
+      feed-forward twist and force-axis speed cap, and of the bounded reference.
+    * ``max_accel``: (m/s^2, rad/s^2) norm limits of the bounded reference's linear and angular
+      acceleration (a command's ``accel`` beyond them is followed at these limits).
+    """
 
     workspace_min: tuple[float, float, float] = (-0.9, -0.9, -0.1)  # m, world
     workspace_max: tuple[float, float, float] = (0.9, 0.9, 1.2)
     max_stiffness: tuple[float, ...] = (2e4, 2e4, 2e4, 1500.0, 1500.0, 1500.0)
     max_wrench: tuple[float, ...] = (120.0, 120.0, 120.0, 40.0, 40.0, 40.0)  # N, N*m
-    max_speed: tuple[float, float] = (1.0, 3.0)  # m/s, rad/s (feed-forward and speed cap)
+    max_speed: tuple[float, float] = (1.0, 3.0)  # m/s, rad/s
+    max_accel: tuple[float, float] = (5.0, 15.0)  # m/s^2, rad/s^2
+
+    def __post_init__(self) -> None:
+        for name in ("max_speed", "max_accel"):
+            v = getattr(self, name)
+            if len(v) != 2 or not all(math.isfinite(float(x)) and float(x) > 0 for x in v):
+                raise ValueError(f"ControllerLimits.{name}: expected 2 finite values > 0 "
+                                 f"(linear, angular), got {v!r}")
 
 
 @dataclass(frozen=True)
 class ControllerSettings:
-    """Gains and filters. Force gains are dimensionless (N per N of error) and 1/s."""
+    """Gains and filters. Force gains are dimensionless (N per N of error) and 1/s.
+
+    Bounded reference (module docstring): ``reference_bandwidth`` (rad/s) is its natural frequency
+    in the linear region (small corrections of the target), ``brake_fraction`` the share of
+    ``limits.max_accel`` its braking curve plans with. Joint speeds, as fractions of each joint's
+    URDF velocity limit: above ``joint_speed_onset`` the governor scales the reference's speed
+    limits down, linearly to zero at the limit; above ``joint_barrier_onset`` the barrier torque
+    removes the excess at the rate ``joint_speed_gain`` (1/s; ``gain * dt`` must stay well below 1
+    for a stable 1 kHz loop).
+    """
 
     dt: float = 1e-3
     force_kp: float = 0.4
@@ -189,10 +256,27 @@ class ControllerSettings:
     wrench_slew: tuple[float, float] = (150.0, 30.0)  # N/s, N*m/s
     null_stiffness: float = 20.0  # N*m/rad
     null_damping: float = 2.0  # N*m*s/rad
-    q_null: tuple[float, ...] | None = None  # posture; None: the first q seen
+    q_null: tuple[float, ...] | None = None  # posture; None: the first finite q seen
     fault_ratio: float = 1.5
     fault_stiffness_scale: float = 0.25
+    reference_bandwidth: float = 60.0  # rad/s
+    brake_fraction: float = 0.8
+    joint_speed_onset: float = 0.8  # of the URDF velocity limit: governor
+    joint_barrier_onset: float = 0.9  # of the URDF velocity limit: barrier torque
+    joint_speed_gain: float = 200.0  # 1/s
     limits: ControllerLimits = field(default_factory=ControllerLimits)
+
+    def __post_init__(self) -> None:
+        checks = {"dt": (self.dt, 0.0, 0.1), "reference_bandwidth":
+                  (self.reference_bandwidth, 0.0, 0.25 / self.dt if self.dt > 0 else 0.0),
+                  "brake_fraction": (self.brake_fraction, 0.0, 1.0),
+                  "joint_speed_onset": (self.joint_speed_onset, 0.0, 0.99),
+                  "joint_barrier_onset": (self.joint_barrier_onset, 0.0, 1.0),
+                  "joint_speed_gain": (self.joint_speed_gain, 0.0, 0.5 / self.dt if self.dt > 0
+                                       else 0.0)}
+        for name, (v, lo, hi) in checks.items():
+            if not (math.isfinite(float(v)) and lo < float(v) <= hi):
+                raise ValueError(f"ControllerSettings.{name}: {v!r} outside ({lo}, {hi}]")
 
 
 @dataclass(frozen=True)
@@ -208,33 +292,21 @@ class FaultInfo:
 # Command P: pd 0:3 | Rd 3:12 | twist 12:18 | accel 18:24 | K 24:30 | 2*zeta 30:36 | T 36:72 |
 #            S 72:78 | target 78:84 | wmax 84:90 | wfault 90:96 | cap 96:102
 # Gains G:   Df 0:6 | kcap 6:12 | ilim 12:18 | thr 18:24 | slew*dt 24:30 | kp 30 | ki*dt 31 |
-#            alpha 32 | kn 33 | dn 34 | tau_max 35:42 | q_null 42:49
-# State Z:   w_filt 0:6 | w_ref 6:12 | k_i*integral 12:18 | in_contact 18:24
-_P_LEN, _G_LEN, _Z_LEN = 102, 49, 24
-OK, FAULT_WRENCH, FAULT_NONFINITE, FAULT_SENSOR = 0, 1, 2, 3
-
-
-@njit(cache=True)
-def _mv(A, x):  # pragma: no cover - compiled
-    """A @ x with loops: numba's ``@`` calls BLAS, whose per-call cost dominates at this size."""
-    out = np.zeros(A.shape[0])
-    for i in range(A.shape[0]):
-        s = 0.0
-        for j in range(A.shape[1]):
-            s += A[i, j] * x[j]
-        out[i] = s
-    return out
-
-
-@njit(cache=True)
-def _mtv(A, x):  # pragma: no cover - compiled
-    """A.T @ x with loops."""
-    out = np.zeros(A.shape[1])
-    for j in range(A.shape[0]):
-        xj = x[j]
-        for i in range(A.shape[1]):
-            out[i] += A[j, i] * xj
-    return out
+#            alpha 32 | kn 33 | dn 34 | tau_max 35:42 | q_null 42:49 | dq_max 49:56 |
+#            joint onset 56 | joint gain 57 | v_max 58:60 | a_max 60:62 | ref k_p 62 | ref k_v 63 |
+#            dt 64 | brake fraction 65 | barrier onset 66
+# State Z:   w_filt 0:6 | w_ref 6:12 | k_i*integral 12:18 | in_contact 18:24 | p_r 24:27 |
+#            R_r 27:36 | xi_r 36:42 | a_r 42:48 | reference live 48 | filter seeded 49 |
+#            h of the last good tick 50:57
+_P_LEN, _G_LEN, _Z_LEN = 102, 67, 57
+OK, FAULT_WRENCH, FAULT_NONFINITE, FAULT_SENSOR, FAULT_INPUT = 0, 1, 2, 3, 4
+#: Which command field each packed slice of P comes from (for the fault message).
+_P_FIELDS = ((0, 12, "pose"), (12, 18, "twist"), (18, 24, "accel"), (24, 30, "stiffness"),
+             (30, 36, "damping_ratio"), (36, 72, "force_frame"), (72, 78, "force_axes"),
+             (78, 84, "wrench"), (84, 96, "max_contact_wrench"),
+             (96, 102, "max_force_axis_speed"))
+_CMD_ARRAYS = ("pose", "wrench", "force_frame", "twist", "accel", "stiffness", "damping_ratio",
+               "max_contact_wrench")
 
 
 @njit(cache=True, fastmath=False)
@@ -243,26 +315,40 @@ def _hybrid_law(q, dq, w, J, Minv, h, p, R, P, G, Z, tau):  # pragma: no cover -
 
     Runs compiled (numba): the same law in numpy glue cost ~100 us per tick, 5x the physics step.
     ``_hybrid_law.py_func`` is the identical pure-Python version, used by the tests as reference.
-    Returns OK, FAULT_WRENCH (filtered wrench beyond the fault threshold), FAULT_SENSOR (a
-    non-finite F/T reading; the state is left untouched) or FAULT_NONFINITE; ``tau`` is written
-    only with OK.
+    Returns OK; FAULT_INPUT (non-finite joint state, model quantities or installed command: nothing
+    is written); FAULT_WRENCH (filtered wrench beyond the fault threshold: nothing is written, the
+    filter included); FAULT_SENSOR (a non-finite F/T reading: the filter keeps its value, ``tau``
+    is written from it); FAULT_NONFINITE (a non-finite torque: ``tau`` is not written).
     """
+    for i in range(7):
+        if not (np.isfinite(q[i]) and np.isfinite(dq[i]) and np.isfinite(h[i])):
+            return FAULT_INPUT
+    for i in range(P.shape[0]):
+        if not np.isfinite(P[i]):
+            return FAULT_INPUT
+    sensor_ok = True
     for i in range(6):
         if not np.isfinite(w[i]):
-            return FAULT_SENSOR
+            sensor_ok = False
     for i in range(7):  # pinocchio fills the upper triangle of M^-1 only
         for j in range(i):
             Minv[i, j] = Minv[j, i]
     T = P[36:72].reshape(6, 6)
     S = P[72:78]
-    alpha = G[32]
-    wf = Z[0:6]
-    for i in range(6):
-        wf[i] += alpha * (w[i] - wf[i])
+    wf = Z[0:6].copy()
+    if sensor_ok:
+        if Z[49] < 0.5:  # first finite reading seeds the filter
+            wf[:] = w
+        else:
+            for i in range(6):
+                wf[i] += G[32] * (w[i] - wf[i])
     wF = _mtv(T, wf)
     for i in range(6):
         if abs(wF[i]) > P[90 + i]:
             return FAULT_WRENCH
+    if sensor_ok:
+        Z[0:6] = wf
+        Z[49] = 1.0
     X = np.zeros((7, 6))  # M^-1 J^T
     for i in range(7):
         for k in range(6):
@@ -280,13 +366,15 @@ def _hybrid_law(q, dq, w, J, Minv, h, p, R, P, G, Z, tau):  # pragma: no cover -
             Li[k, i] = s
         Li[i, i] += 1e-6
     Lam = _spd_inverse(Li)
-    # Motion part: Cartesian impedance in TCP axes, clipped per force-frame axis.
-    Rd = P[3:12].reshape(3, 3)
-    e = np.empty(6)
-    e[:3] = P[0:3] - p
-    e[3:] = _rotvec(Rd @ R.T)
     xi = _mv(J, dq)
-    ev = P[12:18] - xi
+    _reference_step(p, R, xi, dq, P, G, Z)
+    # Motion part: Cartesian impedance in TCP axes around the reference, clipped per force-frame
+    # axis.
+    Rr = Z[27:36].reshape(3, 3)
+    e = np.empty(6)
+    e[:3] = Z[24:27] - p
+    e[3:] = _rotvec(_mmt3(Rr, R))
+    ev = Z[36:42] - xi
     K = P[24:30]
     Fw = np.empty(6)  # impedance wrench, world axes
     for blk in range(2):
@@ -304,7 +392,7 @@ def _hybrid_law(q, dq, w, J, Minv, h, p, R, P, G, Z, tau):  # pragma: no cover -
         Fw[o:o + 3] = _mv(R, ft)
     FF = _mtv(T, Fw)  # force-frame axes
     xiF = _mtv(T, xi)
-    La = _mv(Lam, P[18:24])  # feed-forward of the target acceleration ...
+    La = _mv(Lam, Z[42:48])  # feed-forward of the reference acceleration ...
     LaF = _mtv(T, La)
     for i in range(6):
         FF[i] = min(max(FF[i], -P[84 + i]), P[84 + i]) + LaF[i]
@@ -330,65 +418,17 @@ def _hybrid_law(q, dq, w, J, Minv, h, p, R, P, G, Z, tau):  # pragma: no cover -
     t0 = G[33] * (G[42:49] - q) - G[34] * dq
     tn = t0 - _mtv(J, _mv(Lam, _mtv(X, t0)))
     out = _mtv(J, F) + h + tn
+    for i in range(7):  # joint speed barrier: the excess over the onset decays at G[57] (1/s)
+        over = abs(dq[i]) - G[66] * G[49 + i]
+        if over > 0.0:
+            out[i] -= G[57] / max(Minv[i, i], 1e-9) * over * np.sign(dq[i])
     for i in range(7):
         if not np.isfinite(out[i]):
             return FAULT_NONFINITE
+    for i in range(7):
         tau[i] = min(max(out[i], -G[35 + i]), G[35 + i])
-    return OK
-
-
-@njit(cache=True)
-def _spd_inverse(A):  # pragma: no cover - compiled
-    """Inverse of a symmetric positive-definite matrix by Cholesky (no LAPACK round trip)."""
-    n = A.shape[0]
-    L = np.zeros((n, n))
-    for i in range(n):
-        for j in range(i + 1):
-            s = A[i, j]
-            for k in range(j):
-                s -= L[i, k] * L[j, k]
-            if i == j:
-                L[i, i] = np.sqrt(max(s, 1e-12))
-            else:
-                L[i, j] = s / L[j, j]
-    Li = np.zeros((n, n))  # L^-1, lower triangular
-    for i in range(n):
-        Li[i, i] = 1.0 / L[i, i]
-        for j in range(i):
-            s = 0.0
-            for k in range(j, i):
-                s -= L[i, k] * Li[k, j]
-            Li[i, j] = s / L[i, i]
-    out = np.zeros((n, n))  # Li^T Li
-    for i in range(n):
-        for j in range(i, n):
-            s = 0.0
-            for k in range(j, n):
-                s += Li[k, i] * Li[k, j]
-            out[i, j] = s
-            out[j, i] = s
-    return out
-
-
-@njit(cache=True)
-def _rotvec(Rm):  # pragma: no cover - compiled
-    """Rotation vector of a rotation matrix; mirrors ``spatial.matrix_to_rotvec``."""
-    c = min(1.0, max(-1.0, (Rm[0, 0] + Rm[1, 1] + Rm[2, 2] - 1.0) * 0.5))
-    th = np.arccos(c)
-    w = np.array([Rm[2, 1] - Rm[1, 2], Rm[0, 2] - Rm[2, 0], Rm[1, 0] - Rm[0, 1]])
-    if th < 1e-6:
-        return 0.5 * w
-    if np.pi - th < 1e-4:
-        k = 0
-        for i in range(1, 3):
-            if Rm[i, i] > Rm[k, k]:
-                k = i
-        axis = 0.5 * (Rm[:, k] + np.eye(3)[:, k]) / np.sqrt(max(0.5 * (Rm[k, k] + 1.0), 1e-12))
-        axis = axis / np.sqrt(axis @ axis)
-        if axis @ w < 0.0:
-            axis = -axis
-        return axis * th
-    return w * (th / (2.0 * np.sin(th)))
+        Z[50 + i] = h[i]
+    return FAULT_SENSOR if not sensor_ok else OK
 
 
 class HybridForcePositionController:
@@ -412,6 +452,16 @@ class HybridForcePositionController:
         G[33] = s.null_stiffness
         G[34] = s.null_damping
         G[35:42] = model.tau_max
+        G[49:56] = model.dq_max
+        G[56] = s.joint_speed_onset
+        G[57] = s.joint_speed_gain
+        G[66] = s.joint_barrier_onset
+        G[58:60] = s.limits.max_speed
+        G[60:62] = s.limits.max_accel
+        G[62] = 0.5 * s.reference_bandwidth  # k_p; k_v = 4 k_p: critically damped, w_n = 2 k_p
+        G[63] = 2.0 * s.reference_bandwidth
+        G[64] = s.dt
+        G[65] = s.brake_fraction
         self._P = np.zeros(_P_LEN)
         self._Z = np.zeros(_Z_LEN)
         self._tau = np.zeros(7)
@@ -422,9 +472,10 @@ class HybridForcePositionController:
 
     # -- commands ------------------------------------------------------------------------------
     def reset(self) -> None:
-        """Forget filter, integrator, posture and command (call after a backend reset)."""
+        """Forget filter, integrator, reference, posture and command (call after a backend reset)."""
         self._Z[:] = 0.0
         self._started = False
+        self._pending_hold = None
         self.cmd = None
         self.fault = None
         if self.s.q_null is not None:
@@ -434,6 +485,15 @@ class HybridForcePositionController:
     def wrench_filtered(self) -> np.ndarray:
         """Low-passed F/T wrench (N, N*m; robot on environment, about the TCP, world axes)."""
         return self._Z[0:6].copy()
+
+    @property
+    def reference(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The bounded reference the impedance tracks: position (m), rotation matrix, twist
+        ``[v, w]`` (m/s, rad/s) and acceleration (m/s^2, rad/s^2), world axes; valid after a tick
+        (module docstring)."""
+        Z = self._Z
+        return (Z[24:27].copy(), Z[27:36].reshape(3, 3).copy(), Z[36:42].copy(),
+                Z[42:48].copy())
 
     @property
     def wrench_reference(self) -> np.ndarray:
@@ -451,11 +511,34 @@ class HybridForcePositionController:
             self.rejected += 1
             raise CommandRejected(f"expected a MotionForceCommand, got {type(cmd).__name__}")
         try:
+            self._check_finite(cmd)
             self._check_limits(cmd)
         except CommandRejected:
             self.rejected += 1
             raise
         self._install(cmd)
+
+    @staticmethod
+    def _check_finite(cmd: MotionForceCommand) -> None:
+        """Re-check finiteness: validation ran at construction, but a frozen command's arrays can
+        be made writeable and changed since."""
+        arrays = [getattr(cmd, name) for name in _CMD_ARRAYS]
+        try:
+            flat = np.concatenate([np.ravel(a) for a in arrays]
+                                  + [np.asarray(cmd.max_force_axis_speed, float)])
+            ok = flat.dtype.kind == "f" and bool(np.isfinite(flat).all())
+        except (TypeError, ValueError):
+            ok = False
+        if ok:
+            return
+        for name in (*_CMD_ARRAYS, "max_force_axis_speed"):
+            try:
+                a = np.asarray(getattr(cmd, name), dtype=float)
+            except (TypeError, ValueError) as exc:
+                raise CommandRejected(f"{name}: not numeric ({getattr(cmd, name)!r})") from exc
+            if not np.all(np.isfinite(a)):
+                raise CommandRejected(f"{name}: non-finite value in {a.tolist()} (changed after "
+                                      "validation)")
 
     def _check_limits(self, cmd: MotionForceCommand) -> None:
         lim = self.s.limits
@@ -527,17 +610,50 @@ class HybridForcePositionController:
             P[3:12] = (rotvec_to_matrix(w * dt) @ P[3:12].reshape(3, 3)).reshape(-1)
 
     def clear_fault(self) -> None:
-        """Leave the fault state; the hold command stays until a new one is set."""
+        """Leave the fault state; the hold command stays until a new one is set. The bounded
+        reference restarts from the measured pose on the next tick; the wrench filter keeps its
+        last finite value (or, if no finite reading came yet, is seeded by the next one)."""
         self.fault = None
+        self._Z[48] = 0.0
+        if not np.all(np.isfinite(self._Z[0:6])):  # cannot happen through compute(); be sure
+            self._Z[0:6] = 0.0
+            self._Z[49] = 0.0
 
-    def _latch_fault(self, t: float, reason: str) -> None:
-        m = self.model
+    def _latch_fault(self, t: float, reason: str, hold_now: bool = True) -> None:
+        """Latch a fault and install the soft hold at the measured pose (``hold_now=False``: at the
+        next tick with a finite joint state, when there is no measured pose now)."""
+        P = self._P
+        scale = self.s.fault_stiffness_scale
+        K, zeta2, wmax = P[24:30].copy(), P[30:36].copy(), P[84:90].copy()
+        if not (np.all(np.isfinite(np.r_[K, zeta2, wmax])) and np.all(K >= 0)
+                and np.all(wmax > 0)):
+            # The installed command itself is broken (changed after validation): hold with the
+            # defaults instead, and say so.
+            K, zeta2 = np.array(DEFAULT_STIFFNESS), np.full(6, 1.6)
+            wmax = np.array(DEFAULT_MAX_CONTACT_WRENCH)
+            reason += "; holding with the default impedance"
         self.fault = FaultInfo(t, reason, tuple(float(x) for x in self._Z[0:6]))
-        c = self.cmd
-        self._install(MotionForceCommand.hold(
-            m.p.copy(), m.R.copy(), stiffness=c.stiffness * self.s.fault_stiffness_scale,
-            damping_ratio=c.damping_ratio, max_contact_wrench=c.max_contact_wrench))
+        self._pending_hold = (K * scale, zeta2 / 2.0, wmax)
+        if hold_now:
+            self._install_pending_hold()
+
+    def _install_pending_hold(self) -> None:
+        m = self.model
+        K, zeta, wmax = self._pending_hold
+        self._install(MotionForceCommand.hold(m.p.copy(), m.R.copy(), stiffness=K,
+                                              damping_ratio=zeta, max_contact_wrench=wmax))
+        self._pending_hold = None
         self._Z[12:18] = 0.0
+        self._Z[48] = 0.0  # the reference restarts from the measured pose
+
+    def _input_fault_reason(self, q: np.ndarray, dq: np.ndarray) -> str:
+        """Which input made the compiled law return FAULT_INPUT (for the fault message)."""
+        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(dq))):
+            return f"non-finite joint state (q={np.asarray(q).tolist()}, dq={np.asarray(dq).tolist()})"
+        for lo, hi, name in _P_FIELDS:
+            if not np.all(np.isfinite(self._P[lo:hi])):
+                return f"non-finite value in the installed command's {name}"
+        return "non-finite model quantity (pinocchio) at the measured joint state"
 
     # -- the 1 kHz law -------------------------------------------------------------------------
     def compute(self, t: float, q: np.ndarray, dq: np.ndarray, wrench: np.ndarray) -> np.ndarray:
@@ -546,29 +662,44 @@ class HybridForcePositionController:
         Without a command it holds the pose of its first tick."""
         m = self.model
         m.update(q, dq)
-        if not self._started:
-            self._Z[0:6] = wrench
-            if self.s.q_null is None:
-                self._G[42:49] = q
-            self._started = True
-        if self.cmd is None:
-            self._install(MotionForceCommand.hold(m.p.copy(), m.R.copy()))
+        if not self._started or self.cmd is None or self._pending_hold is not None:
+            # Rare ticks (the first, the first good one after a bad joint state). With a
+            # non-finite state nothing is installed: the law refuses that state below.
+            if np.all(np.isfinite(q)) and np.all(np.isfinite(dq)):
+                if not self._started:
+                    if self.s.q_null is None:
+                        self._G[42:49] = q
+                    self._started = True
+                if self.cmd is None:
+                    self._install(MotionForceCommand.hold(m.p.copy(), m.R.copy()))
+                if self._pending_hold is not None:
+                    self._install_pending_hold()
         args = (q, dq, wrench, m.J, m.Minv, m.h, m.p, m.R)
         code = _hybrid_law(*args, self._P, self._G, self._Z, self._tau)
-        if code == FAULT_SENSOR:
-            if self.fault is None:
-                self._latch_fault(t, "non-finite F/T reading")
-            args = (q, dq, self._Z[0:6].copy(), m.J, m.Minv, m.h, m.p, m.R)  # last good value
+        if code == OK:
+            return self._tau.copy()
+        if code == FAULT_INPUT:
+            reason = self._input_fault_reason(q, dq)
+            if reason.startswith("non-finite joint") or reason.startswith("non-finite model"):
+                # No model at this state: gravity and Coriolis of the last good tick; the hold is
+                # installed at the next finite state.
+                if self.fault is None:
+                    self._latch_fault(t, reason, hold_now=False)
+                return np.clip(self._Z[50:57], -m.tau_max, m.tau_max)
+            self._latch_fault(t, reason)  # the hold replaces the broken command
+            code = _hybrid_law(*args, self._P, self._G, self._Z, self._tau)
+        if code == FAULT_SENSOR and self.fault is None:
+            self._latch_fault(t, "non-finite F/T reading")
             code = _hybrid_law(*args, self._P, self._G, self._Z, self._tau)
         if code == FAULT_WRENCH and self.fault is None:
             self._latch_fault(t, "contact wrench beyond fault_ratio * max_contact_wrench")
             code = _hybrid_law(*args, self._P, self._G, self._Z, self._tau)
         if code == FAULT_WRENCH:
             # Already faulted and still pushed beyond the threshold: keep yielding (hold law).
-            self._P[90:96] = np.inf
+            self._P[90:96] = np.finfo(float).max  # finite: the law refuses a non-finite command
             code = _hybrid_law(*args, self._P, self._G, self._Z, self._tau)
         if code == FAULT_NONFINITE:
             if self.fault is None:
                 self._latch_fault(t, "non-finite torque")
-            self._tau[:] = np.clip(np.nan_to_num(m.h), -m.tau_max, m.tau_max)
+            self._tau[:] = np.clip(m.h, -m.tau_max, m.tau_max)  # finite: the law checked h
         return self._tau.copy()

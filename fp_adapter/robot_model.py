@@ -22,6 +22,9 @@ class RobotModel:
     After ``update(q, dq)``: ``p`` (m) and ``R`` TCP pose in the world, ``J`` (6x7), ``twist``
     (6,), ``M`` (7x7, kg*m^2), ``h`` (7,) Coriolis + gravity torques (N*m), ``Minv`` (7x7, upper
     triangle filled; :meth:`mass_inverse` returns the full matrix).
+
+    Limits, from the URDF's ``<limit>`` tags: ``q_lower`` / ``q_upper`` (rad), ``dq_max`` (rad/s,
+    the joint velocity limits), ``tau_max`` (N*m, the effort limits).
     """
 
     def __init__(self, urdf: str | Path, tcp_xyz, tcp_R: np.ndarray, tool_link: str = "fp_tool"):
@@ -37,6 +40,10 @@ class RobotModel:
         self.q_lower = self.model.lowerPositionLimit.copy()
         self.q_upper = self.model.upperPositionLimit.copy()
         self.tau_max = self.model.effortLimit.copy()
+        self.dq_max = self.model.velocityLimit.copy()
+        if not (np.all(np.isfinite(self.dq_max)) and np.all(self.dq_max > 0)):
+            raise ValueError(f"{urdf}: every joint needs a positive velocity limit (rad/s) in its "
+                             f"<limit> tag, got {self.dq_max.tolist()}")
         self._il = np.tril_indices(7, -1)
         self.update(pin.neutral(self.model), np.zeros(7))
 
