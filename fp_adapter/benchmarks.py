@@ -11,7 +11,8 @@ import time
 
 import numpy as np
 
-__all__ = ["bench_controller", "bench_dtw", "bench_scheduler", "bench_local_policy"]
+__all__ = ["bench_controller", "bench_dtw", "bench_scheduler", "bench_local_policy",
+           "bench_local_policy_load"]
 
 
 def bench_controller(backend: str = "pybullet", ticks: int = 3000, blocks: int = 5,
@@ -324,3 +325,59 @@ def bench_local_policy(ckpt: str | None = None, steps: int = 1500, warmup: int =
         "load_avg_1min": round(os.getloadavg()[0], 2),
         "goal_ratio_le_0.25": p95 / period <= 0.25,
     }
+
+
+def _start_rollout_load(seconds: float = 600.0):
+    """A PyBullet rollout in another process (the scripted stand-in on push-and-flip through the
+    scheduler and the controller, trial after trial), the load a local policy meets beside an
+    evaluation; returns the ``Popen`` (terminate it when done)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[1] / "plugins" / "scripted_global.py"
+    code = ("import sys, time\n"
+            "from fp_adapter.cli import main\n"
+            f"end = time.monotonic() + {float(seconds)}\n"
+            "while time.monotonic() < end:\n"
+            f"    main(['wrap', {str(script)!r}, '--task', 'flip', '--latency', '0.1', '--json'])\n")
+    return subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+
+
+def bench_local_policy_load(ckpt: str | None = None, steps: int = 1500,
+                            threads: tuple[int, ...] = (1, 2), settle_s: float = 8.0) -> dict:
+    """The local policy's 50 Hz step latency with each of ``threads`` intra-op thread counts,
+    first on a quiet machine (``idle``), then with a PyBullet rollout running in another process
+    (``loaded``; :func:`_start_rollout_load`, measured after ``settle_s`` s of start-up). Each
+    case is :func:`bench_local_policy`; reported per case: ``step_ms_p50``, ``step_ms_p95``,
+    ``ratio`` (p95 / 20 ms) and the load average. ``best_loaded_threads``: the count with the
+    lowest loaded p95 (the evidence for :data:`fp_adapter.wrap.LOCAL_THREADS`)."""
+    import time as _time
+
+    from fp_adapter.wrap import LOCAL_THREADS
+
+    keys = ("step_ms_p50", "step_ms_p95", "step_ms_max", "ratio", "load_avg_1min")
+    out: dict = {"ckpt": ckpt, "steps": int(steps), "idle": {}, "loaded": {}}
+    for n in threads:
+        r = bench_local_policy(ckpt, steps=steps, threads=n)
+        out["idle"][str(n)] = {k: r[k] for k in keys}
+    proc = _start_rollout_load()
+    try:
+        _time.sleep(settle_s)
+        if proc.poll() is not None:
+            raise RuntimeError(f"the load rollout exited early (code {proc.returncode})")
+        for n in threads:
+            r = bench_local_policy(ckpt, steps=steps, threads=n)
+            out["loaded"][str(n)] = {k: r[k] for k in keys}
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(10.0)
+        except Exception:  # noqa: BLE001 - a rollout that ignores SIGTERM is killed
+            proc.kill()
+            proc.wait()
+    out["best_loaded_threads"] = int(min(out["loaded"],
+                                         key=lambda n: out["loaded"][n]["step_ms_p95"]))
+    out["default_threads"] = LOCAL_THREADS
+    return out

@@ -7,7 +7,9 @@ Errors the user can fix exit with code 2 and a one-line message (a traceback onl
 from __future__ import annotations
 
 import json
+import os
 import sys
+import traceback
 
 import click
 
@@ -43,12 +45,32 @@ class PluginCommandsGroup(click.Group):
 
 
 def _emit(result: dict, as_json: bool) -> None:
+    """Print ``result``: one JSON object with ``as_json``, else one ``key: value`` per line."""
     if as_json:
         click.echo(json.dumps(result))
         return
-    width = max(len(k) for k in result)
+    width = max((len(k) for k in result), default=0)
     for k, v in result.items():
         click.echo(f"{k:>{width}}: {v}")
+
+
+# Called first in every command that writes, before any expensive work (fp_adapter.output_paths).
+def _check_output_dir(path: str | os.PathLike, what: str = "--out") -> None:
+    from fp_adapter.output_paths import ensure_writable_dir
+
+    ensure_writable_dir(path, what)
+
+
+def _check_output_file(path: str | os.PathLike, what: str = "--out") -> None:
+    from fp_adapter.output_paths import ensure_writable_file
+
+    ensure_writable_file(path, what)
+
+
+def _check_new_dir(path: str | os.PathLike, what: str) -> None:
+    from fp_adapter.output_paths import ensure_new_dir
+
+    ensure_new_dir(path, what)
 
 
 @click.group(cls=PluginCommandsGroup, context_settings={"help_option_names": ["-h", "--help"]})
@@ -155,13 +177,14 @@ def doctor(as_json: bool) -> None:
 
 
 @cli.command()
-@click.option("--task", required=True, help="Task name (see `fp-adapter tasks`).")
+@click.option("--task", required=True, help="Task name or alias (see `fp-adapter tasks`).")
 @click.option("--backend", type=BACKENDS, default="pybullet", show_default=True)
 @click.option("--episodes", type=click.IntRange(1, 100000), required=True)
 @click.option("--out", type=click.Path(file_okay=False), required=True,
-              help="Directory for episode_*.h5 files (numbering continues after existing ones).")
+              help="Directory for episode_*.h5 files (each episode takes the lowest free index; "
+                   "nothing is overwritten, other collects may write there at the same time).")
 @click.option("--seed", type=int, default=0, show_default=True,
-              help="Episode k uses layout seed SEED + k.")
+              help="The episode of index I uses layout seed SEED + I (no seed is recorded twice).")
 @click.option("--workers", type=click.IntRange(1, 64), default=1, show_default=True,
               help="Parallel processes.")
 @click.option("--image-size", type=click.IntRange(16, 1024), default=128, show_default=True,
@@ -171,60 +194,100 @@ def collect(task: str, backend: str, episodes: int, out: str, seed: int, workers
             image_size: int, as_json: bool) -> None:
     """Record demonstrations of TASK with its scripted expert (force-feedback stand-in).
 
-    Each episode is one HDF5 file (1 kHz state, 15 Hz global and wrist images, ground-truth
-    interaction frames, stages), written atomically: an interrupted run keeps every finished one.
+    Each episode is one HDF5 file (1 kHz state, 15 Hz global and wrist images with per-frame
+    checksums, ground-truth interaction frames, stages), written atomically and created
+    exclusively: an interrupted run keeps every finished one, concurrent collects into one
+    directory interleave their indices, and a resumed one fills gaps and continues. Stale temp
+    files and claims of crashed writers are removed first. JSON keys: task, backend, episodes,
+    out, files, seeds, success_rate, wall_s_per_episode, sim_s_per_episode, failed_seeds,
+    removed_stale.
     """
-    from sims.collect import collect as run_collect
+    from pathlib import Path
 
+    from fp_adapter.recording_safety import clean_stale
+    from sims.collect import collect as run_collect
+    from sims.tasks import resolve_task_name
+
+    task = resolve_task_name(task)
+    _check_output_dir(out)
+    removed = clean_stale(out) if Path(out).is_dir() else []
     res = run_collect(task, backend, episodes, out, seed=seed, workers=workers,
                       image_size=image_size, progress=not as_json)
     summary = {"task": task, "backend": backend, "episodes": len(res), "out": out,
+               "files": [Path(r["path"]).name for r in res], "seeds": [r["seed"] for r in res],
                "success_rate": sum(r["success"] for r in res) / len(res),
                "wall_s_per_episode": round(sum(r["wall_s"] for r in res) / len(res), 3),
                "sim_s_per_episode": round(sum(r["sim_s"] for r in res) / len(res), 3),
-               "failed_seeds": [r["seed"] for r in res if not r["success"]]}
+               "failed_seeds": [r["seed"] for r in res if not r["success"]],
+               "removed_stale": removed}
     _emit(summary, as_json)
 
 
 @cli.command()
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 def tasks(as_json: bool) -> None:
-    """List the tasks, their stages, tools, force bands and object variants (`eval --variant`).
+    """List the tasks, their stages, tools, force bands, object variants (`eval --variant`) and
+    aliases (accepted by every command that takes a task).
 
     JSON: {task: {stages, half_credit, tool, force_band_n, duration_s, variants: {name:
-    overrides}}}."""
-    from sims.tasks import TASKS
+    overrides}, aliases}}."""
+    from sims.tasks import TASK_ALIASES, TASKS
 
+    aliases = {name: sorted(a for a, c in TASK_ALIASES.items() if c == name) for name in TASKS}
     if as_json:
         click.echo(json.dumps({name: {
             "stages": list(cls.stages), "half_credit": list(cls.half_credit),
             "tool": cls.tool.name, "force_band_n": list(cls.force_band_n),
-            "duration_s": cls.duration_s, "variants": cls.variants}
+            "duration_s": cls.duration_s, "variants": cls.variants, "aliases": aliases[name]}
             for name, cls in sorted(TASKS.items())}, default=str))
         return
     for name, cls in sorted(TASKS.items()):
         extra = sorted(set(cls.variants) - {"default"})
         click.echo(f"{name:>14}: stages {', '.join(cls.stages)}; tool {cls.tool.name}; "
                    f"force band {cls.force_band_n[0]:g}-{cls.force_band_n[1]:g} N"
-                   + (f"; variants {', '.join(extra)}" if extra else ""))
+                   + (f"; variants {', '.join(extra)}" if extra else "")
+                   + (f"; alias {', '.join(aliases[name])}" if aliases[name] else ""))
 
 
 @cli.command("inspect")
 @click.argument("directory", type=click.Path(exists=True, file_okay=False))
+@click.option("--verify", is_flag=True,
+              help="Also read every dataset, check every checksum and decode every image; exit "
+                   "2 naming file and field when anything is wrong.")
+@click.option("--clean", is_flag=True,
+              help="First remove stale temp files and claims (their writer is gone, or they are "
+                   "older than --stale-after).")
+@click.option("--stale-after", "stale_after_s", type=click.FloatRange(1.0, min_open=False),
+              default=3600.0, show_default=True, help="s; with --clean.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
-def inspect_cmd(directory: str, as_json: bool) -> None:
+def inspect_cmd(directory: str, verify: bool, clean: bool, stale_after_s: float,
+                as_json: bool) -> None:
     """Summarise the demonstration episodes in DIRECTORY.
 
     Episode count, success rate, per-stream rates measured from the timestamps (median over
     episodes of (n - 1) / duration) and durations, parameter ranges, mean stage values, invalid
-    files (each with its error, naming file and field) and temp files of interrupted writes.
-    JSON keys include episodes, success_rate and streams (each with rate_hz).
+    files (each with its error, naming file and field), duplicate seeds (the same demonstration
+    twice) and temp files of interrupted writes. JSON keys include episodes, success_rate,
+    streams (each with rate_hz), duplicate_seeds, temp_files, cleaned (with --clean) and verify
+    (with --verify: ok, problems [{file, field, error}], unchecked [{file, reason}] for files of
+    schema 1, which record no checksums).
     """
-    from fp_adapter.demonstrations import inspect_dir
+    from pathlib import Path
 
+    from fp_adapter.demonstrations import inspect_dir
+    from fp_adapter.recording_safety import clean_stale, verify_dir
+
+    cleaned = clean_stale(directory, stale_after_s) if clean else None
     rep = inspect_dir(directory)
+    if cleaned is not None:
+        rep["cleaned"] = cleaned
+    if verify:
+        rep["verify"] = verify_dir(directory)
+    failed = verify and not rep["verify"]["ok"]
     if as_json:
         click.echo(json.dumps(rep))
+        if failed:
+            sys.exit(2)  # like doctor: the exit status is the verdict
         return
     sr = rep["success_rate"]
     click.echo(f"episodes: {rep['episodes']} valid of {rep['files']} files, success rate "
@@ -245,8 +308,23 @@ def inspect_cmd(directory: str, as_json: bool) -> None:
         click.echo("stages (mean): " + ", ".join(f"{k} {v:.2f}" for k, v in rep["stages"].items()))
     for bad in rep["invalid"]:
         click.echo(f"invalid: {bad['error']}")
+    for dup in rep["duplicate_seeds"]:
+        click.echo(f"duplicate seed: {dup['task']} seed {dup['seed']} in {', '.join(dup['files'])}")
+    for name in rep.get("cleaned") or []:
+        click.echo(f"removed stale file: {name}")
     for tmp in rep["temp_files"]:
-        click.echo(f"temp file of an interrupted write: {tmp}")
+        click.echo(f"temp file (being written, or of an interrupted write): {tmp}")
+    if verify:
+        v = rep["verify"]
+        for note in v["unchecked"]:
+            click.echo(f"no checksums: {note['file']}: {note['reason']}")
+        for pr in v["problems"]:
+            click.echo(f"problem: {Path(directory) / pr['file']}: {pr['field']}: {pr['error']}")
+        verdict = "ok" if v["ok"] else f"{len(v['problems'])} problems"
+        click.echo(f"verify: {v['verified']} of {v['files']} files verified, {v['frames']} frames "
+                   f"decoded: {verdict}")
+        if failed:
+            sys.exit(2)  # like doctor: the exit status is the verdict
 
 
 @cli.command("plot")
@@ -256,6 +334,7 @@ def inspect_cmd(directory: str, as_json: bool) -> None:
 @click.option("--out", type=click.Path(dir_okay=False), required=True, help="PNG file to write.")
 def plot_cmd(directory: str, index: int, out: str) -> None:
     """Plot force, TCP twist and the stage timeline of one episode of DIRECTORY to a PNG."""
+    _check_output_file(out)
     from fp_adapter.demonstrations import list_episodes, plot_episode
 
     episodes = list_episodes(directory)
@@ -319,11 +398,15 @@ def plugins_cmd(as_json: bool) -> None:
 @click.option("--method", type=click.Choice(METHODS), default=None,
               help="[default: force-policy with --local, else global+scheduler]")
 @click.option("--trials", type=click.IntRange(1, 10000), default=1, show_default=True)
-@click.option("--seed", type=int, default=0, show_default=True,
-              help="Trial k uses layout seed SEED + k.")
+@click.option("--seed", type=int, default=20000, show_default=True,
+              help="Trial k uses layout seed SEED + k (held-out test seeds by default; a warning "
+                   "when they overlap the demonstrations of a trained component in use).")
 @click.option("--latency", "latency_s", type=click.FloatRange(0.0, 10.0), default=None,
               help="Inject this inference latency (s) on the simulated clock [default: the "
                    "measured wall time of each call].")
+@click.option("--local-latency", "local_latency_s", type=click.FloatRange(0.0, 1.0), default=None,
+              help="Inject the local policy's latency (s) on the simulated clock [default: "
+                   "measured].")
 @click.option("--deadline", "deadline_s", type=click.FloatRange(0.0, 600.0, min_open=True),
               default=1.0, show_default=True,
               help="Validation deadline (s) of the first inference (the scheduler's deadline).")
@@ -339,7 +422,7 @@ def plugins_cmd(as_json: bool) -> None:
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 def wrap_cmd(file: str | None, policy_name: str | None, task: str, backend: str,
              local_ckpt: str | None, method: str | None, trials: int, seed: int,
-             latency_s: float | None,
+             latency_s: float | None, local_latency_s: float | None,
              deadline_s: float, options: tuple[str, ...], image_size: int | None,
              max_seconds: float | None, save_plugin: str | None, as_json: bool) -> None:
     """Run the policy in FILE as the global plug-in of TASK and print stage-wise results.
@@ -352,13 +435,16 @@ def wrap_cmd(file: str | None, policy_name: str | None, task: str, backend: str,
     policy joins it (method force-policy). JSON keys as the evaluation: task,
     backend, method, policy, privileged, trials, stages, final, success_rate, the task's
     metrics (pushed_distance_cm for the flip), max_contact_force_n, faults, scheduler_faults,
-    per_trial, note, plugin, validation.
+    per_trial, note, plugin, validation, phi_source, seed_warning, global_inference_failures,
+    local_inference_errors, policy_stops (and the local policy's keys with --local).
     """
+    if save_plugin is not None:
+        _check_new_dir(save_plugin, "--save-plugin")
     from fp_adapter.wrap import WrapRequest, parse_options, wrap
 
     req = WrapRequest(file=file, policy=policy_name, task=task, backend=backend,
                       local=local_ckpt, method=method, trials=trials, seed=seed,
-                      latency_s=latency_s,
+                      latency_s=latency_s, local_latency_s=local_latency_s,
                       deadline_s=deadline_s, options=parse_options(options),
                       image_size=image_size, max_seconds=max_seconds, save_plugin=save_plugin)
 
@@ -369,6 +455,8 @@ def wrap_cmd(file: str | None, policy_name: str | None, task: str, backend: str,
                        f"{r['sim_s']:.1f} s simulated in {r['wall_s']:.1f} s", err=True)
 
     res = wrap(req, on_trial=on_trial)
+    if res.get("seed_warning"):
+        click.echo(f"fp-adapter: warning: {res['seed_warning']}", err=True)
     if as_json:
         click.echo(json.dumps(res))
         return
@@ -384,7 +472,8 @@ def wrap_cmd(file: str | None, policy_name: str | None, task: str, backend: str,
     click.echo("stages: " + ", ".join(f"{n} {v:.2f}" for n, v in res["stages"].items())
                + f"; final {res['final']:.2f}; success rate {res['success_rate']:.2f}")
     skip = {"task", "backend", "method", "policy", "privileged", "trials", "seed", "stages",
-            "final", "success_rate", "per_trial", "note", "plugin", "validation"}
+            "final", "success_rate", "per_trial", "note", "plugin", "validation",
+            "seed_warning"}
     for k, v in res.items():
         if k not in skip:
             click.echo(f"{k}: {v}")
@@ -423,6 +512,7 @@ def train_global_cmd(demos: str, out: str, epochs: int, batch_size: int, lr: flo
     """
     from fp_adapter.vision_policy import TrainSettings, train_vision_policy
 
+    _check_output_dir(out)
     rep = train_vision_policy(demos, out, TrainSettings(
         epochs=epochs, batch_size=batch_size, lr=lr, horizon=horizon, action_dt=action_dt,
         image_size=image_size, threads=threads, val_fraction=val_fraction, seed=seed),
@@ -459,6 +549,7 @@ def label_cmd(directory: str, method: str, patch_samples: int | None, evaluate: 
 
     params = LabelParams(patch_samples=patch_samples)
     if not evaluate:
+        _check_output_dir(directory, "DIRECTORY")  # labels go into its episode files
         res = label_dir(directory, method, params)
         if as_json:
             click.echo(dumps(res))
@@ -490,6 +581,7 @@ def plot_frames_cmd(directory: str, index: int, out: str, method: str) -> None:
     """Plot recovered vs ground-truth interaction-frame axes of one episode, modes as a band."""
     from fp_adapter.demonstrations import list_episodes
     from fp_adapter.labelling import plot_frames
+    _check_output_file(out)
 
     episodes = list_episodes(directory)
     if index >= len(episodes):
@@ -543,6 +635,7 @@ def train_cmd(directory: str, out_dir: str, epochs: int, batch_size: int, resume
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     from fp_adapter.training import TrainConfig, train
 
+    _check_output_dir(out_dir)
     phi_source = None
     if global_file is not None:
         from pathlib import Path
@@ -585,19 +678,28 @@ def train_cmd(directory: str, out_dir: str, epochs: int, batch_size: int, resume
                    "which costs the same].")
 @click.option("--steps", type=click.IntRange(50, 10**6), default=1500, show_default=True,
               help="Timed 50 Hz steps (after 50 warm-up steps).")
-@click.option("--threads", type=click.IntRange(1, 256), default=2, show_default=True,
-              help="torch intra-op threads.")
+@click.option("--threads", type=click.IntRange(1, 256), default=1, show_default=True,
+              help="torch intra-op threads (the default of wrap / eval).")
+@click.option("--loaded", is_flag=True,
+              help="Also measure 1 and 2 threads on a quiet machine and with a PyBullet rollout "
+                   "running in another process (key 'load'; adds about a minute).")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
-def bench_local_policy_cmd(ckpt: str | None, steps: int, threads: int, as_json: bool) -> None:
+def bench_local_policy_cmd(ckpt: str | None, steps: int, threads: int, loaded: bool,
+                           as_json: bool) -> None:
     """Per-step latency of the local force policy at 50 Hz, batch 1, on THREADS CPU threads.
 
     Each step is a whole LocalPolicy call; the wrist CNN runs only when a new 15 Hz frame (or a
     new phi, every 0.5 s) arrives. Prints step_ms_p50, step_ms_p95, period_ms (20) and
     ratio = p95 / period (goal <= 0.25), with the CNN / non-CNN step medians and the load average.
+    With --loaded, 'load' holds p50 / p95 for 1 and 2 threads, idle and beside a rollout, and
+    best_loaded_threads (what the default thread count was chosen from).
     """
-    from fp_adapter.benchmarks import bench_local_policy
+    from fp_adapter.benchmarks import bench_local_policy, bench_local_policy_load
 
-    _emit(bench_local_policy(ckpt, steps=steps, threads=threads), as_json)
+    res = bench_local_policy(ckpt, steps=steps, threads=threads)
+    if loaded:
+        res["load"] = bench_local_policy_load(ckpt, steps=steps)
+    _emit(res, as_json)
 
 
 @cli.command("eval")
@@ -651,6 +753,9 @@ def bench_local_policy_cmd(ckpt: str | None, steps: int, threads: int, as_json: 
 @click.option("--video", is_flag=True, help="Save an annotated mp4 per trial.")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), default="results",
               show_default=True, help="Results directory (JSON, traces, plots, videos).")
+@click.option("--overwrite", is_flag=True,
+              help="Replace an existing result of the same name [default: keep it and write this "
+                   "one as <name>__run2.json, with a warning].")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 def eval_cmd(task: str, backend: str, policy: str, policy_name: str | None,
              options: tuple[str, ...], local_ckpt: str | None, method: str | None, trials: int,
@@ -658,11 +763,14 @@ def eval_cmd(task: str, backend: str, policy: str, policy_name: str | None,
              push_duration: float, push_delay: float, push_trigger: str, push_link: str | None,
              latency_s: float | None, local_latency_s: float | None, image_size: int | None,
              max_seconds: float | None, demos: str | None, contact_gate_n: float | None,
-             video: bool, out_dir: str, as_json: bool) -> None:
+             video: bool, out_dir: str, overwrite: bool, as_json: bool) -> None:
     """Evaluate METHOD on TASK: stage-wise success over TRIALS held-out seeds, in parallel.
 
-    Writes OUT/<task>__<backend>__<method>__<policy>[...].json (keys: task, backend, method,
-    policy, trials, seed, stage_names, stages (accumulated stage-wise success, half credit as
+    Writes OUT/<task>__<backend>__<method>__<policy>[...].json (<policy>: the reference or
+    installed name, or the plug-in file's stem; never overwritten without --overwrite; keys:
+    task, backend, method, policy, policy_label, phi_source, seed_warning,
+    global_inference_failures, local_inference_errors, local_latency_ms, trials, seed,
+    stage_names, stages (accumulated stage-wise success, half credit as
     the paper), final, ci95 (95% CI per stage, as the paper's supplementary table),
     success_rate, pushed_distance_cm (+ _std, _max; flip), max_contact_force_n, faults,
     scheduler_faults, local_authority_fraction, local, local_labels, local_train_backend,
@@ -673,6 +781,7 @@ def eval_cmd(task: str, backend: str, policy: str, policy_name: str | None,
     from fp_adapter.evaluation import EvalSpec, run_eval, stage_line, summary_view, write_results
     from fp_adapter.wrap import parse_options
 
+    _check_output_dir(out_dir)
     method = method or ("force-policy" if local_ckpt else "global+scheduler")
     disturbance = None
     if push_force is not None:
@@ -708,7 +817,12 @@ def eval_cmd(task: str, backend: str, policy: str, policy_name: str | None,
     finally:
         if bar is not None:
             bar.close()
-    written = write_results(res, out_dir)
+    written = write_results(res, out_dir, overwrite=overwrite)
+    if res.get("seed_warning"):
+        click.echo(f"fp-adapter: warning: {res['seed_warning']}", err=True)
+    if "renamed_from" in written:
+        click.echo(f"fp-adapter: warning: {written['renamed_from']} exists: wrote "
+                   f"{written['result']} instead (--overwrite replaces it)", err=True)
     if as_json:
         click.echo(json.dumps({**summary_view(res), "files": written}))
         return
@@ -732,6 +846,9 @@ def report_cmd(results_dir: str, out_path: str | None, plots: bool) -> None:
     from fp_adapter.report import load_results, write_report
 
     out = Path(out_path) if out_path else Path(results_dir) / "report.md"
+    _check_output_file(out)
+    if plots:
+        _check_output_dir(Path(results_dir) / "plots", "RESULTS_DIR/plots")
     path = write_report(results_dir, out)
     click.echo(f"wrote {path}")
     if plots:
@@ -743,26 +860,63 @@ def report_cmd(results_dir: str, out_path: str | None, plots: bool) -> None:
         click.echo(f"wrote {png}")
 
 
+# Errors the user can fix (bad input, a missing or unwritable file, a policy that fails its
+# checks): exit 2 with one line. Anything else is a bug: traceback, exit 1.
+USER_ERRORS = (ValueError, OSError, RuntimeError, KeyError)
+
+
+def error_message(exc: BaseException) -> str:
+    """The one-line message of a user error: an ``OSError`` names its path(s) and reason (errno
+    text), a ``KeyError`` its key, anything else its text."""
+    if isinstance(exc, OSError) and exc.strerror and exc.filename is not None:
+        paths = f"{exc.filename}" + (f" -> {exc.filename2}" if exc.filename2 is not None else "")
+        return f"{paths}: {exc.strerror}"
+    if isinstance(exc, KeyError) and exc.args:
+        return str(exc.args[0])
+    if isinstance(exc, click.ClickException):
+        return exc.format_message()
+    return str(exc) or type(exc).__name__
+
+
+def _json_error(exc: BaseException, as_json: bool) -> None:
+    """With ``--json``, stdout still gets exactly one object: ``{"error", "type"}``."""
+    if as_json:
+        click.echo(json.dumps({"error": error_message(exc), "type": type(exc).__name__}))
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of the ``fp-adapter`` console script."""
-    debug = "--debug" in (argv if argv is not None else sys.argv[1:])
+    """Entry point of the ``fp-adapter`` console script: 0 on success, 2 on a user error (also
+    with ``--debug``, which prints the traceback first), 1 on an abort or an internal error
+    (traceback). With ``--json`` anywhere in the arguments an error also prints one JSON object
+    ``{"error": message, "type": exception class}`` on stdout."""
+    args = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in args
+    as_json = "--json" in args
     try:
-        cli.main(args=argv, prog_name="fp-adapter", standalone_mode=False)
+        # Without standalone mode click returns a command's ctx.exit(n) code instead of exiting.
+        rc = cli.main(args=args, prog_name="fp-adapter", standalone_mode=False)
     except click.exceptions.Exit as exc:
         return exc.exit_code
-    except click.Abort:
+    except click.Abort as exc:
+        _json_error(exc, as_json)
         click.echo("aborted", err=True)
         return 1
     except click.ClickException as exc:
+        if debug:
+            traceback.print_exc()
+        _json_error(exc, as_json)
         exc.show()
         return 2
-    except (ValueError, FileNotFoundError, RuntimeError, KeyError) as exc:
+    except USER_ERRORS as exc:
         if debug:
-            raise
-        msg = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
-        click.echo(f"fp-adapter: error: {msg}", err=True)
+            traceback.print_exc()
+        _json_error(exc, as_json)
+        click.echo(f"fp-adapter: error: {error_message(exc)}", err=True)
         return 2
-    return 0
+    except Exception as exc:
+        _json_error(exc, as_json)
+        raise
+    return rc if isinstance(rc, int) and not isinstance(rc, bool) else 0
 
 
 if __name__ == "__main__":

@@ -12,11 +12,12 @@ episode start, each stream with its own timestamps (never assume a rate: measure
 :func:`inspect_dir`); quaternions ``[w, x, y, z]``; twist ``[v, w]``; wrench ``[f, m]`` applied by
 the robot on the environment, moment about the TCP, world axes; lengths in m, angles in rad.
 
-File layout (schema version :data:`SCHEMA_VERSION`)::
+File layout (schema version :data:`SCHEMA_VERSION`; files of every version in
+:data:`READABLE_SCHEMAS` load)::
 
     /                         root attributes
         format                "fp_adapter.episode"
-        schema_version        int, == SCHEMA_VERSION
+        schema_version        int, in READABLE_SCHEMAS (2 is written; 1 has no checksums)
         task, backend         str (copies of meta["task"], meta["backend"])
         seed                  int (copy of meta["seed"])
         success               bool
@@ -42,6 +43,8 @@ File layout (schema version :data:`SCHEMA_VERSION`)::
         renderer     (M,)    S   render path that produced the frame ("pybullet-tiny", ...)
         rgb_data     (B,)    u1  encoded images, concatenated
         rgb_offsets  (M+1,)  i8  frame i is rgb_data[rgb_offsets[i]:rgb_offsets[i+1]]
+        rgb_crc32    (M,)    u4  (schema >= 2) CRC-32 (zlib) of each frame's encoded bytes,
+                                 checked whenever a frame is decoded; depth_crc32 likewise
         depth_data, depth_offsets   (only when has_depth) 16-bit single-channel PNG of depth in
                      mm (attr unit_m = 0.001): quantised to 1 mm (error <= 0.5 mm), range
                      1 mm .. 65.535 m (saturated beyond), 0 = no depth, decoded as NaN
@@ -68,24 +71,35 @@ File layout (schema version :data:`SCHEMA_VERSION`)::
         power_source (L,)    S   one of POWER_SOURCES
         <other>      (L,...) any numeric / bool / byte-string array with L rows
 
-Atomicity: :meth:`EpisodeWriter.finish` writes ``.<name>.<token>.tmp`` in the destination
-directory, fsyncs it, ``os.replace``-s it onto the final name and fsyncs the directory, so a
-crash leaves either the complete episode or a hidden temp file that :func:`list_episodes`
-ignores (and :func:`inspect_dir` reports under ``temp_files``). :func:`write_labels` rebuilds the
-file into such a temp file (copying every other group, which also reclaims the space of replaced
-labels) and swaps it in the same way.
+Checksums (schema >= 2): every dataset is written with HDF5's Fletcher-32 chunk checksum (HDF5
+verifies it on every read, so a flipped byte anywhere is an "unreadable" error naming the
+dataset), and every encoded image additionally carries its CRC-32 (``rgb_crc32`` /
+``depth_crc32``), which :class:`ImageSequence` checks before decoding. Schema-1 files have
+neither; ``fp-adapter inspect --verify`` says so instead of failing them.
+
+Atomicity: :meth:`EpisodeWriter.finish` writes ``.<name>.<pid>-<host>-<token>.tmp`` in the
+destination directory, fsyncs it, hard-links it to the final name (``os.link`` fails if that name
+exists, so two writers can never overwrite each other; ``renumber=True`` then moves on to the next
+free ``episode_<index>.h5``), removes the temp name and fsyncs the directory, so a crash leaves
+either the complete episode or a hidden temp file that :func:`list_episodes` ignores (and
+:func:`inspect_dir` reports under ``temp_files``; :mod:`fp_adapter.recording_safety` removes stale
+ones). :func:`write_labels` rebuilds the file into such a temp file (copying every other group,
+which also reclaims the space of replaced labels) and ``os.replace``-s it over the original.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
 import re
 import secrets
+import socket
 import statistics
 import time
-from collections.abc import Iterator, Mapping, Sequence
+import zlib
+from collections.abc import Collection, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -98,6 +112,7 @@ from fp_adapter import __version__
 
 __all__ = [
     "SCHEMA_VERSION",
+    "READABLE_SCHEMAS",
     "FORMAT_NAME",
     "TASK_MODES",
     "POWER_SOURCES",
@@ -112,19 +127,25 @@ __all__ = [
     "ImageFrame",
     "Labels",
     "episode_filename",
+    "episode_index",
+    "claim_path",
+    "temp_owner",
+    "HOST_TAG",
     "load_episode",
     "list_episodes",
     "list_temp_files",
     "write_labels",
     "load_labels",
     "inspect_dir",
+    "duplicate_seeds",
     "save_figure_atomic",
     "plot_episode",
     "depth_to_mm",
     "mm_to_depth",
 ]
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+READABLE_SCHEMAS = (1, 2)  # 1: no checksums (no Fletcher-32 filters, no rgb_crc32 / depth_crc32)
 FORMAT_NAME = "fp_adapter.episode"
 EPISODE_SUFFIX = ".h5"
 TASK_MODES = ("free", "surface", "insertion", "rotation")
@@ -134,7 +155,13 @@ DEPTH_UNIT_M = 0.001
 QUAT_TOL = 1e-4  # | |q| - 1 | allowed for stored quaternions
 ROT_TOL = 1e-4  # max |R^T R - I| and |det R - 1| allowed for stored rotations
 
-_TEMP_RE = re.compile(r"^\..+\.[0-9a-f]{12}\.tmp$")
+# ".<final name>.[<pid>-<host tag>-]<12 hex>.tmp" (the pid/host part since schema 2)
+_TEMP_RE = re.compile(r"^\.(?P<final>.+)\.(?:(?P<pid>\d+)-(?P<host>[0-9a-f]{8})-)?[0-9a-f]{12}\.tmp$")
+_EPISODE_RE = re.compile(r"^episode_(\d+)\.h5$")
+CLAIM_SUFFIX = ".claim"
+#: This machine's tag in temp-file names (8 hex of the host name's SHA-1): a writer's pid can only
+#: be checked on the machine it runs on.
+HOST_TAG = hashlib.sha1(socket.gethostname().encode("utf-8")).hexdigest()[:8]
 _METHOD_RE = re.compile(r"^[A-Za-z0-9_.\-]+$")
 
 # Column slices of the writer's state buffer, and each field's per-row shape.
@@ -166,6 +193,7 @@ _CAMERA_ATTRS: dict[str, dict[str, str]] = {
     "pose": {"unit": "m", "layout": "x,y,z,qw,qx,qy,qz", "frame": "world", "quaternion": "wxyz",
              "camera_axes": "opencv: x right, y down, z forward"},
 }
+_CRC_ATTRS: dict[str, str] = {"algorithm": "crc32 (zlib)", "of": "each frame's encoded bytes"}
 _GT_ATTRS: dict[str, dict[str, str]] = {
     "t": {"unit": "s", "time_base": "episode start"},
     "origin": {"unit": "m", "frame": "world"},
@@ -222,7 +250,8 @@ def _need(cond: bool, fld: str, reason: str) -> None:
 # ---------------------------------------------------------------------------------------------
 # Array checks (shared by the writer before it writes and by the loader)
 # ---------------------------------------------------------------------------------------------
-_KIND_NAMES = {"f8": "float64", "u1": "uint8", "i8": "int64", "S": "fixed-length bytes",
+_KIND_NAMES = {"f8": "float64", "u1": "uint8", "u4": "uint32", "i8": "int64",
+               "S": "fixed-length bytes",
                "num": "a numeric or bool dtype"}
 
 
@@ -374,8 +403,26 @@ def _check_scalar_attrs(attrs: Mapping[str, Any], where: str) -> dict[str, Any]:
 # Atomic file replacement
 # ---------------------------------------------------------------------------------------------
 def _temp_path(final: Path) -> Path:
-    """Hidden temp name next to ``final``: ``.<name>.<12 hex>.tmp`` (ignored by listings)."""
-    return final.with_name(f".{final.name}.{secrets.token_hex(6)}.tmp")
+    """Hidden temp name next to ``final``: ``.<name>.<pid>-<host tag>-<12 hex>.tmp`` (ignored by
+    listings; the pid and :data:`HOST_TAG` tell a stale temp file from one being written)."""
+    return final.with_name(f".{final.name}.{os.getpid()}-{HOST_TAG}-{secrets.token_hex(6)}.tmp")
+
+
+def temp_owner(path: str | os.PathLike) -> tuple[int, str] | None:
+    """``(pid, host tag)`` of the writer of temp file ``path``, None when its name carries none
+    (temp files of schema-1 writers) or it is no temp file."""
+    m = _TEMP_RE.match(Path(path).name)
+    if m is None or m["pid"] is None:
+        return None
+    return int(m["pid"]), m["host"]
+
+
+def claim_path(final: str | os.PathLike) -> Path:
+    """The claim file of episode name ``final``: ``.<name>.claim`` (hidden; see
+    :func:`fp_adapter.recording_safety.claim_episode`). A writer renumbering its episode skips
+    names that are claimed."""
+    final = Path(final)
+    return final.with_name(f".{final.name}{CLAIM_SUFFIX}")
 
 
 def _fsync_path(p: Path, directory: bool = False) -> None:
@@ -386,19 +433,46 @@ def _fsync_path(p: Path, directory: bool = False) -> None:
         os.close(fd)
 
 
+def _fsync_dir(directory: Path) -> None:
+    try:
+        _fsync_path(directory, directory=True)
+    except OSError:  # some filesystems refuse directory fsync; the rename / link itself is atomic
+        pass
+
+
 def _commit(tmp: Path, final: Path) -> None:
-    """fsync ``tmp``, rename it onto ``final`` atomically, fsync the directory."""
+    """fsync ``tmp``, rename it onto ``final`` atomically (replacing it), fsync the directory."""
     _fsync_path(tmp)
     os.replace(tmp, final)
+    _fsync_dir(final.parent)
+
+
+def _commit_new(tmp: Path, final: Path) -> None:
+    """fsync ``tmp`` and give it the name ``final`` only if no file has that name: ``os.link``
+    is atomic and fails with ``FileExistsError`` (``tmp`` is then left in place for the caller).
+    Then drop the temp name and fsync the directory."""
+    _fsync_path(tmp)
     try:
-        _fsync_path(final.parent, directory=True)
-    except OSError:  # some filesystems refuse directory fsync; the rename itself is atomic
-        pass
+        os.link(tmp, final)
+    except FileExistsError:
+        raise
+    except OSError as exc:
+        raise OSError(f"{final.parent}: cannot hard-link {tmp.name} to {final.name} ({exc}); "
+                      "episodes are created with os.link so that none is ever overwritten, which "
+                      "this filesystem does not support") from exc
+    tmp.unlink()
+    _fsync_dir(final.parent)
 
 
 def episode_filename(index: int) -> str:
     """Canonical episode file name, ``episode_000042.h5`` (sorts in collection order)."""
     return f"episode_{int(index):06d}{EPISODE_SUFFIX}"
+
+
+def episode_index(path: str | os.PathLike) -> int | None:
+    """The index of a canonical episode name (``episode_000042.h5`` -> 42), else None."""
+    m = _EPISODE_RE.match(Path(path).name)
+    return None if m is None else int(m[1])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -461,7 +535,11 @@ class EpisodeWriter:
     nested dict of numbers, str, bools, lists); any other JSON-able keys are kept. It is copied
     at construction (later changes by the caller are not recorded). ``image_codec`` is ``"png"``
     (lossless) or ``"jpeg"`` (``jpeg_quality`` 1..100); depth is always 16-bit PNG in mm.
-    Refuses an existing ``path`` unless ``overwrite``.
+    Refuses an existing ``path`` unless ``overwrite``. Without ``overwrite`` the file is created
+    exclusively at :meth:`finish`: if another writer took ``path`` in the meantime, ``finish``
+    raises ``FileExistsError`` (nothing is overwritten, nothing written), or with ``renumber``
+    (only for ``episode_<index>.h5`` names) takes the next free, unclaimed index and updates
+    :attr:`path`.
 
     As a context manager it aborts on an exception, and also when the block ends without
     :meth:`finish` or :meth:`abort` (then it raises, so data is never dropped silently).
@@ -469,7 +547,8 @@ class EpisodeWriter:
 
     def __init__(self, path: str | os.PathLike, meta: Mapping[str, Any], *,
                  image_codec: str = "png", jpeg_quality: int = 90, png_compression: int = 3,
-                 overwrite: bool = False, capacity: int = 16384) -> None:
+                 overwrite: bool = False, renumber: bool = False,
+                 capacity: int = 16384) -> None:
         self.path = Path(path)
         if self.path.suffix != EPISODE_SUFFIX:
             raise ValueError(f"{self.path}: episode files end with {EPISODE_SUFFIX}")
@@ -477,6 +556,9 @@ class EpisodeWriter:
             raise FileNotFoundError(f"{self.path.parent}: directory does not exist")
         if self.path.exists() and not overwrite:
             raise FileExistsError(f"{self.path}: exists (pass overwrite=True to replace it)")
+        if renumber and (overwrite or episode_index(self.path) is None):
+            raise ValueError(f"{self.path}: renumber needs an episode_<index>.h5 name and no "
+                             "overwrite")
         if image_codec not in ("png", "jpeg"):
             raise ValueError(f"image_codec must be 'png' or 'jpeg', got {image_codec!r}")
         if not 1 <= int(jpeg_quality) <= 100 or not 0 <= int(png_compression) <= 9:
@@ -491,6 +573,7 @@ class EpisodeWriter:
         self.jpeg_quality = int(jpeg_quality)
         self.png_compression = int(png_compression)
         self.overwrite = overwrite
+        self.renumber = renumber
         self._state = np.empty((max(16, int(capacity)), _STATE_WIDTH))
         self._n = 0
         self._gt = np.empty((1024, 13))
@@ -636,9 +719,10 @@ class EpisodeWriter:
         """Validate everything, write the file atomically and return its path.
 
         ``stages`` maps stage names to numbers (e.g. 1.0 reached, 0.0 not; bools are stored as
-        1.0 / 0.0). On any error
-        (invalid data: :class:`DemoFormatError`; I/O) nothing is left at ``path`` and the writer
-        is closed.
+        1.0 / 0.0). On any error (invalid data: :class:`DemoFormatError`; ``path`` taken by
+        another writer without ``renumber``: ``FileExistsError``; I/O) nothing is written and the
+        writer is closed. With ``renumber`` the returned path (and :attr:`path`) may differ from
+        the one given.
         """
         if not self._open:
             raise RuntimeError(f"{self.path}: writer already finished or aborted")
@@ -654,20 +738,41 @@ class EpisodeWriter:
                 _validate_episode_arrays(data)
             except _FieldError as e:
                 raise DemoFormatError(self.path, e.field, e.reason) from None
-            if self.path.exists() and not self.overwrite:
+            if self.path.exists() and not (self.overwrite or self.renumber):
                 raise FileExistsError(f"{self.path}: appeared while recording; not overwritten")
             tmp = _temp_path(self.path)
             try:
                 with h5py.File(tmp, "w") as f:
                     _write_root(f, self.meta, bool(success), stages_plain)
                     _write_episode_arrays(f, data, self)
-                _commit(tmp, self.path)
+                if self.overwrite:
+                    _commit(tmp, self.path)
+                else:
+                    self.path = self._link_new(tmp)
             except BaseException:
                 tmp.unlink(missing_ok=True)
                 raise
         finally:
             self._release()
         return self.path
+
+    def _link_new(self, tmp: Path) -> Path:
+        """Link ``tmp`` to :attr:`path`, or with ``renumber`` to the first later
+        ``episode_<index>.h5`` that neither exists nor is claimed; the final path."""
+        final = self.path
+        while True:
+            try:
+                _commit_new(tmp, final)
+                return final
+            except FileExistsError:
+                if not self.renumber:
+                    raise FileExistsError(f"{final}: written by another writer while this one "
+                                          "was recording; not overwritten") from None
+            index = episode_index(final) + 1
+            final = final.with_name(episode_filename(index))
+            while final.exists() or claim_path(final).exists():
+                index += 1
+                final = final.with_name(episode_filename(index))
 
     def abort(self) -> None:
         """Discard the recording; nothing is written (idempotent)."""
@@ -697,6 +802,7 @@ class EpisodeWriter:
                 blobs = getattr(c, kind)
                 d[f"{kind}_offsets"] = np.cumsum([0, *map(len, blobs)], dtype=np.int64)
                 d[f"{kind}_data"] = np.frombuffer(b"".join(blobs), dtype=np.uint8)
+                d[f"{kind}_crc32"] = np.array([zlib.crc32(b) for b in blobs], dtype=np.uint32)
             cams[name] = d
         gt = None
         if self._n_gt:
@@ -766,6 +872,8 @@ def _validate_camera(name: str, c: Mapping[str, Any]) -> None:
         _check_array(off, f"{base}/{kind}_offsets", "i8", (), m + 1)
         _need(off[0] == 0 and bool((np.diff(off) > 0).all()) and off[-1] == size,
               f"{base}/{kind}_offsets", f"must rise strictly from 0 to len({kind}_data) = {size}")
+        if c.get(f"{kind}_crc32") is not None:  # absent only in schema-1 files
+            _check_array(c[f"{kind}_crc32"], f"{base}/{kind}_crc32", "u4", (), m)
 
 
 def _validate_gt(g: Mapping[str, np.ndarray]) -> None:
@@ -809,8 +917,10 @@ def _validate_episode_arrays(d: Mapping[str, Any]) -> None:
 # ---------------------------------------------------------------------------------------------
 def _dataset(g: h5py.Group, name: str, data: np.ndarray, attrs: Mapping[str, Any] | None = None,
              compress: bool = True) -> None:
+    """A chunked dataset with HDF5's Fletcher-32 checksum per chunk (verified by HDF5 on every
+    read), gzip-compressed unless ``compress`` is False (encoded images)."""
     kw = {"compression": "gzip", "compression_opts": 4, "shuffle": True} if compress else {}
-    ds = g.create_dataset(name, data=data, **kw)
+    ds = g.create_dataset(name, data=data, chunks=True, fletcher32=True, **kw)
     for k, v in (attrs or {}).items():
         ds.attrs[k] = v
 
@@ -848,10 +958,12 @@ def _write_episode_arrays(f: h5py.File, d: Mapping[str, Any], w: EpisodeWriter) 
         _dataset(cg, "renderer", c["renderer"])
         _dataset(cg, "rgb_data", c["rgb_data"], compress=False)
         _dataset(cg, "rgb_offsets", c["rgb_offsets"])
+        _dataset(cg, "rgb_crc32", c["rgb_crc32"], _CRC_ATTRS)
         if c["has_depth"]:
             _dataset(cg, "depth_data", c["depth_data"], {"unit_m": DEPTH_UNIT_M, "invalid": 0,
                                                          "encoding": "png16"}, compress=False)
             _dataset(cg, "depth_offsets", c["depth_offsets"])
+            _dataset(cg, "depth_crc32", c["depth_crc32"], _CRC_ATTRS)
     if d["gt_frames"] is not None:
         gg = f.create_group("gt_frames")
         for k, v in d["gt_frames"].items():
@@ -938,7 +1050,28 @@ class ImageSequence:
         self.width = int(c["width"])
         self.codec: str = c["codec"]
         self.has_depth = bool(c["has_depth"])
-        self._off = {k: c[f"{k}_offsets"] for k in (("rgb", "depth") if self.has_depth else ("rgb",))}
+        kinds = ("rgb", "depth") if self.has_depth else ("rgb",)
+        self._off = {k: c[f"{k}_offsets"] for k in kinds}
+        self._crc = {k: c.get(f"{k}_crc32") for k in kinds}  # None: schema 1, no checksums
+
+    @property
+    def has_checksums(self) -> bool:
+        """Whether every stream of this camera carries per-frame CRC-32s (schema >= 2)."""
+        return all(v is not None for v in self._crc.values())
+
+    def verify(self) -> list[DemoFormatError]:
+        """Read, checksum and decode every frame (rgb and depth); the errors, one per bad
+        frame (empty when all are good). Opens the file once."""
+        errors = []
+        if not len(self):
+            return errors
+        with _open(self.path) as f:
+            for i in range(len(self)):
+                try:
+                    self._decode(f, i)
+                except DemoFormatError as exc:
+                    errors.append(exc)
+        return errors
 
     def __len__(self) -> int:
         return len(self.t)
@@ -966,9 +1099,17 @@ class ImageSequence:
         off = self._off[kind]
         fld = f"cameras/{self.camera}/{kind}_data"
         try:
-            return np.asarray(f[fld][off[i]:off[i + 1]])
+            blob = np.asarray(f[fld][off[i]:off[i + 1]])
         except (OSError, KeyError, ValueError) as exc:
             raise DemoFormatError(self.path, f"{fld}[{i}]", f"unreadable ({exc})") from None
+        crc = self._crc[kind]
+        if crc is not None:
+            got = zlib.crc32(blob.tobytes())
+            if got != int(crc[i]):
+                raise DemoFormatError(self.path, f"{fld}[{i}]",
+                                      f"CRC-32 {got:08x} differs from the recorded "
+                                      f"{kind}_crc32[{i}] = {int(crc[i]):08x}: corrupt bytes")
+        return blob
 
     def _decode(self, f: h5py.File, i: int) -> ImageFrame:
         base = f"cameras/{self.camera}"
@@ -1077,14 +1218,14 @@ def _attr(obj: h5py.HLObject, key: str, fld: str, types: tuple[type, ...]) -> An
     return v
 
 
-def _load_root(f: h5py.File) -> tuple[dict[str, Any], bool, dict[str, float], float]:
+def _load_root(f: h5py.File) -> tuple[dict[str, Any], bool, dict[str, float], float, int]:
     fmt = _attr(f, "format", "/", (str,))
     _need(fmt == FORMAT_NAME, "/@format", f"is {fmt!r}, not {FORMAT_NAME!r}")
     ver = _attr(f, "schema_version", "/", (int,))
     _need(ver <= SCHEMA_VERSION, "/@schema_version",
           f"{ver} is newer than this fp_adapter's {SCHEMA_VERSION}; upgrade fp_adapter")
-    _need(ver == SCHEMA_VERSION, "/@schema_version",
-          f"{ver} is older than {SCHEMA_VERSION} and no migration exists")
+    _need(ver in READABLE_SCHEMAS, "/@schema_version",
+          f"{ver} is older than {min(READABLE_SCHEMAS)} and no migration exists")
     success = _attr(f, "success", "/", (bool,))
     try:
         meta = json.loads(_attr(f, "meta_json", "/", (str,)))
@@ -1102,10 +1243,10 @@ def _load_root(f: h5py.File) -> tuple[dict[str, Any], bool, dict[str, float], fl
                                            for v in stages.values()),
           "/@stages_json", "must be an object of numbers")
     created = float(_attr(f, "created_unix", "/", (float, int)))
-    return meta, success, {k: float(v) for k, v in stages.items()}, created
+    return meta, success, {k: float(v) for k, v in stages.items()}, created, ver
 
 
-def _load_camera(cg: h5py.Group, name: str) -> dict[str, Any]:
+def _load_camera(cg: h5py.Group, name: str, ver: int) -> dict[str, Any]:
     base = f"cameras/{name}"
     c: dict[str, Any] = {k: _read(cg, k, f"{base}/{k}", _CAMERA_ATTRS[k]) for k in _CAMERA_ATTRS}
     c["renderer"] = _read(cg, "renderer", f"{base}/renderer")
@@ -1123,17 +1264,19 @@ def _load_camera(cg: h5py.Group, name: str) -> dict[str, Any]:
         _need(ds.dtype == np.uint8 and ds.ndim == 1, f"{base}/{kind}_data",
               f"must be 1-D uint8, got {ds.dtype} {ds.shape}")
         c[f"{kind}_data_len"] = int(ds.shape[0])  # bytes stay on disk until a frame is read
+        c[f"{kind}_crc32"] = (_read(cg, f"{kind}_crc32", f"{base}/{kind}_crc32", _CRC_ATTRS)
+                              if ver >= 2 else None)
     if c["has_depth"]:
         unit = _attr(cg["depth_data"], "unit_m", f"{base}/depth_data", (float,))
         _need(unit == DEPTH_UNIT_M, f"{base}/depth_data@unit_m", f"is {unit}, not {DEPTH_UNIT_M}")
     return c
 
 
-def _load_arrays(f: h5py.File) -> dict[str, Any]:
+def _load_arrays(f: h5py.File, ver: int) -> dict[str, Any]:
     sg = _group(f, "state", "state")
     state = {k: _read(sg, k, f"state/{k}", _STATE_ATTRS[k]) for k in _STATE_FIELDS}
     cg = _group(f, "cameras", "cameras")
-    cams = {name: _load_camera(_group(cg, name, f"cameras/{name}"), name) for name in cg}
+    cams = {name: _load_camera(_group(cg, name, f"cameras/{name}"), name, ver) for name in cg}
     gt = None
     if "gt_frames" in f:
         gg = _group(f, "gt_frames", "gt_frames")
@@ -1143,27 +1286,30 @@ def _load_arrays(f: h5py.File) -> dict[str, Any]:
     return {"state": state, "cameras": cams, "gt_frames": gt, "stage_events": events}
 
 
-def load_episode(path: str | os.PathLike) -> Episode:
+def load_episode(path: str | os.PathLike, skip_labels: Collection[str] = ()) -> Episode:
     """Open, validate and load an episode (state, metadata, labels; image bytes stay on disk).
 
     Raises :class:`DemoFormatError` naming the file and the field for any schema violation:
-    unreadable or truncated file, wrong format or schema version, missing group / dataset /
-    attribute, wrong dtype or shape, non-monotonic or negative time, non-finite values,
-    non-unit quaternions, non-rotation matrices, inconsistent image offsets or labels.
+    unreadable or truncated file (or a dataset whose checksum fails), wrong format or schema
+    version, missing group / dataset / attribute, wrong dtype or shape, non-monotonic or negative
+    time, non-finite values, non-unit quaternions, non-rotation matrices, inconsistent image
+    offsets or labels. ``skip_labels``: label methods neither loaded nor validated (the ones a
+    relabelling replaces, so broken old labels do not block their replacement).
     """
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such episode file")
     with _open(path) as f:
         try:
-            meta, success, stages, created = _load_root(f)
-            d = _load_arrays(f)
+            meta, success, stages, created, ver = _load_root(f)
+            d = _load_arrays(f, ver)
             _validate_episode_arrays(d)
             labels = {}
             if "labels" in f:
                 lg = _group(f, "labels", "labels")
                 t = d["state"]["t"]
-                labels = {m: _load_label_group(lg, m, (float(t[0]), float(t[-1]))) for m in lg}
+                labels = {m: _load_label_group(lg, m, (float(t[0]), float(t[-1]))) for m in lg
+                          if m not in skip_labels}
         except _FieldError as e:
             raise DemoFormatError(path, e.field, e.reason) from None
     for c in d["cameras"].values():
@@ -1173,7 +1319,7 @@ def load_episode(path: str | os.PathLike) -> Episode:
     gt = d["gt_frames"]
     ev = d["stage_events"]
     return Episode(
-        path=path, meta=meta, schema_version=SCHEMA_VERSION, success=success, stages=stages,
+        path=path, meta=meta, schema_version=ver, success=success, stages=stages,
         state=StateStream(**s),
         cameras={n: ImageSequence(path, n, c) for n, c in d["cameras"].items()},
         gt_frames=None if gt is None else GroundTruthFrames(
@@ -1265,8 +1411,11 @@ def _validate_labels(a: Mapping[str, np.ndarray], attrs: Mapping[str, Any], base
     if "mask" in a:
         _need(bool(np.isin(a["mask"], (0, 1)).all()), f"{base}/mask", "values must be 0 or 1")
     if "wrench_ref" in a:
+        # NaN in wrench_ref means "position-controlled axis": meaningless without the mask
+        _need("mask" in a, f"{base}/mask", "missing dataset (wrench_ref needs the selection "
+                                           "mask: NaN is allowed only where mask == 0)")
         w = a["wrench_ref"]
-        bad = ~np.isfinite(w) & ((a["mask"] == 1) if "mask" in a else True)
+        bad = ~np.isfinite(w) & (a["mask"] == 1)
         if bad.any():
             i = int(np.argmax(bad.any(axis=1)))
             raise _FieldError(f"{base}/wrench_ref", f"non-finite at row {i} on a force-controlled "
@@ -1322,17 +1471,18 @@ def write_labels(path: str | os.PathLike, method: str, arrays: Mapping[str, Any]
     labeller's provenance (str / int / float / bool), e.g. ``{"recovery": "adaptive",
     "frame": "tcp", "rate_hz": 50.0, "code_version": ...}``; ``frame`` is required with R/rot6d.
 
-    The episode is validated first; the new file is built as a hidden temp copy (every other
-    group copied, the old ``method`` group dropped, the new one written), fsynced and renamed
-    over the original, so a crash leaves the old or the new file, never a mix. Concurrent
-    labelling of the same file is detected (it raises) but not serialised: run one labeller per
-    file at a time.
+    The episode is validated first (except the old ``method`` group: broken labels are
+    replaced, never copied); the new file is built as a hidden temp copy (every other group
+    copied, the old ``method`` group dropped, the new one written), fsynced and renamed over the
+    original, so a crash leaves the old or the new file, never a mix. Concurrent labelling of
+    the same file is detected (it raises) but not serialised: run one labeller per file at a
+    time.
     """
     path = Path(path)
     if not isinstance(method, str) or not _METHOD_RE.match(method):
         raise ValueError(f"{path}: label method {method!r}: use letters, digits, '_', '.', '-'")
     before = os.stat(path)
-    ep = load_episode(path)
+    ep = load_episode(path, skip_labels={method})
     attrs_ok = _check_scalar_attrs(attrs, f"{path}: labels/{method} attrs")
     base = f"labels/{method}"
     try:
@@ -1435,7 +1585,10 @@ def inspect_dir(directory: str | os.PathLike) -> dict[str, Any]:
     ``rate_hz`` = median over episodes of (n - 1) / duration, ``rate_hz_range``, ``duration_s``
     and ``samples`` min/median/max, ``max_gap_s``, ``count`` of episodes having it),
     ``parameters`` (numeric: min/max; others: distinct values), ``stages`` (mean value per stage),
-    ``invalid`` ([{file, error}]; an invalid file never stops the scan) and ``temp_files``.
+    ``invalid`` ([{file, error}]; an invalid file never stops the scan), ``temp_files``,
+    ``schema_versions`` (counts) and ``duplicate_seeds`` ([{task, seed, files}]: valid episodes
+    of one task recorded with the same layout seed, i.e. the same demonstration twice, which
+    could land in both the training and the validation split).
     """
     files = list_episodes(directory)
     eps: list[Episode] = []
@@ -1468,7 +1621,20 @@ def inspect_dir(directory: str | os.PathLike) -> dict[str, Any]:
         "stages": {k: sum(v) / len(v) for k, v in sorted(stage_vals.items())},
         "invalid": invalid,
         "temp_files": [p.name for p in list_temp_files(directory)],
+        "schema_versions": {str(v): sum(ep.schema_version == v for ep in eps)
+                            for v in sorted({ep.schema_version for ep in eps})},
+        "duplicate_seeds": duplicate_seeds(eps),
     }
+
+
+def duplicate_seeds(episodes: Sequence[Episode]) -> list[dict[str, Any]]:
+    """``[{task, seed, files}]`` for every (task, seed) that more than one of ``episodes`` has,
+    sorted by task and seed (file names in listing order)."""
+    by_key: dict[tuple[str, int], list[str]] = {}
+    for ep in episodes:
+        by_key.setdefault((ep.task, int(ep.seed)), []).append(ep.path.name)
+    return [{"task": task, "seed": seed, "files": files}
+            for (task, seed), files in sorted(by_key.items()) if len(files) > 1]
 
 
 # ---------------------------------------------------------------------------------------------

@@ -2,9 +2,11 @@
 
 ``sapien`` declares a dependency on ``opencv-python`` (the GUI build) while fp_adapter wants
 ``opencv-python-headless``; both install a ``cv2`` package into the same folder, so whichever was
-written last wins file by file. ``scripts/install.sh`` removes ``opencv-python`` and reinstalls the
-headless build after everything else; :func:`cv2_status` verifies the result (``pip check`` will
-list sapien's unmet ``opencv-python`` requirement: that is the deliberate choice).
+written last wins file by file. SAPIEN is therefore the optional extra ``[sapien]``: a plain
+``pip install`` of fp_adapter (or of a plug-in package that depends on it) never pulls
+``opencv-python``. ``scripts/install.sh`` installs the extra, then removes ``opencv-python`` and
+reinstalls the headless build; :func:`cv2_status` verifies the result (``pip check`` will list
+sapien's unmet ``opencv-python`` requirement: that is the deliberate choice).
 """
 
 from __future__ import annotations
@@ -41,7 +43,12 @@ def cv2_status() -> dict:
 
 
 def sapien_render_device() -> dict:
-    """Whether SAPIEN can create its own (Vulkan) renderer here; the mirror path is used if not."""
+    """Whether SAPIEN can create its own (Vulkan) renderer here; the mirror path is used if not.
+    SAPIEN is the optional extra ``[sapien]``: without it only the PyBullet backend runs (not a
+    failure of the installation)."""
+    if _version("sapien") is None:
+        return {"available": False, "installed": False,
+                "reason": "sapien not installed (optional: bash scripts/install.sh)"}
     try:
         import sapien
 

@@ -17,10 +17,14 @@ latencies (the default) they depend on the machine's speed, as a real deployment
 Output (:func:`write_results`) under ``out_dir``: ``<name>.json`` (the result object: the keys of
 :func:`fp_adapter.rollout.summarize` plus ``stage_names``, ``ci95``, ``command``, the spec, the
 local checkpoint's label method and training backend, pushed-distance statistics on flip, the
-in-band fraction against the demonstrations' force band when ``demos`` is given),
+in-band fraction against the demonstrations' force band when ``demos`` is given, ``policy_label``
+and ``phi_source`` (what the file is named after), ``seed_warning`` (evaluation seeds that overlap
+the demonstrations of a trained component in use, else None), and the local policy's first-call
+check under ``validation.local``),
 ``traces/<name>/trial_<seed>.npz`` (50 Hz: ``t``, ``wrench``, ``tcp_pose``, ``authority``),
 ``plots/<name>_force.png`` (contact-force profiles against the demos' band) and, with ``video``,
-``videos/<name>/trial_<seed>.mp4``. Every file is written atomically.
+``videos/<name>/trial_<seed>.mp4``. Every file is written atomically, and an existing result is
+never replaced unless asked (:func:`write_results`).
 """
 
 from __future__ import annotations
@@ -42,6 +46,7 @@ from typing import Any
 import numpy as np
 
 from fp_adapter.rollout import METHODS, RolloutConfig, resolve_task, summarize
+from fp_adapter.seeds import overlap_warning
 
 __all__ = [
     "EvalSpec",
@@ -51,6 +56,7 @@ __all__ = [
     "write_results",
     "result_name",
     "resolve_policy_file",
+    "policy_label",
 ]
 
 REPO = Path(__file__).resolve().parents[1]
@@ -127,10 +133,26 @@ def resolve_policy_file(policy: str) -> tuple[str | None, str | None]:
     return None, policy
 
 
+def policy_label(policy: str, policy_name: str | None = None) -> str:
+    """The name a result is filed under for the ``--policy`` value: a reference plug-in's name
+    (also when given as its file), an installed policy's name, or the plug-in file's stem (with
+    ``-<policy_name>`` when one of several policies in it was chosen), so that two different
+    files never share result names."""
+    p = Path(policy).expanduser()
+    if p.suffix != ".py":
+        return policy
+    for name, ref in REFERENCE_POLICIES.items():
+        if p.resolve() == ref.resolve() and policy_name in (None, name):
+            return name
+    return p.stem if policy_name is None else f"{p.stem}-{policy_name}"
+
+
 def result_name(spec: EvalSpec, policy: str, labels: str | None, local_phi: str | None = None,
                 train_backend: str | None = None) -> str:
     """The file stem of a result: ``task__backend__method__policy[__labels][__phi][__trained-on]
-    [__variant][__push]``."""
+    [__variant][__push]``; ``policy`` is :func:`policy_label`, ``local_phi`` the phi the local
+    policy was really fed (``derived`` or the global policy's own; see
+    :func:`fp_adapter.wrap.phi_source`)."""
     parts = [resolve_task(spec.task), spec.backend, spec.method, policy]
     if spec.method == "force-policy" and labels and labels != "adaptive":
         parts.append(f"{labels}-labels")
@@ -166,8 +188,11 @@ class _Worker:
             find_policy,
             load_local,
             local_summary,
+            phi_source,
             policy_cameras,
             policy_image_size,
+            seed_sources,
+            validate_local,
         )
 
         torch.set_num_threads(spec.threads)
@@ -207,9 +232,16 @@ class _Worker:
         robot = SimRobot(self.env)
         self.feed.robot = robot
         c = self.config.scheduler
-        self.validation = validate_policy(self.policy, first_observation(robot), cand.source,
-                                          1.0, c.workspace, c.dt_exec)
+        obs0 = first_observation(robot)
+        self.validation = validate_policy(self.policy, obs0, cand.source, 1.0, c.workspace,
+                                          c.dt_exec)
+        if self.local is not None:
+            self.validation["local"] = validate_local(self.local, self.policy, obs0, spec.local,
+                                                      self._local_cfg, c, cand.name)
         self.feed.robot = None
+        self.label = policy_label(spec.policy, spec.policy_name)
+        self.phi_source = phi_source(self.policy, self.label)
+        self.seed_sources = seed_sources(self.policy, self.label, spec.local, self._local_cfg)
 
     def run(self, seed: int) -> dict:
         """One trial with layout seed ``seed``. The policy is rebuilt with ``seed`` in its
@@ -303,6 +335,7 @@ def _run_seed(seed: int) -> dict:
 def _info_of(w: _Worker) -> dict:
     return {"policy": w.cand.name, "privileged": w.cand.privileged, "plugin": w.cand.source,
             "validation": w.validation, "stage_names": list(w.env.task.stages),
+            "policy_label": w.label, "phi_source": w.phi_source, "seed_sources": w.seed_sources,
             **w.local_info}
 
 
@@ -405,6 +438,8 @@ def run_eval(spec: EvalSpec, on_trial: Callable[[dict], None] | None = None) -> 
         res["pushed_distance_cm_max"] = round(float(d.max()), 3)
     res.update({k: info.get(k) for k in ("local", "local_labels", "local_train_backend",
                                          "local_phi")})
+    res.update({"policy_label": info["policy_label"], "phi_source": info["phi_source"],
+                "seed_warning": overlap_warning(seeds, info["seed_sources"])})
     res.update({"plugin": info["plugin"], "validation": info["validation"],
                 "disturbance": _effective_disturbance(spec.disturbance),
                 "contact_gate_n": spec.contact_gate_n,
@@ -443,17 +478,24 @@ def _add_band(res: dict, demos: str) -> None:
 
 
 def write_results(res: dict, out_dir: str | os.PathLike, command: str | None = None,
-                  plot: bool = True) -> dict[str, Any]:
+                  plot: bool = True, overwrite: bool = False) -> dict[str, Any]:
     """Write ``res`` (from :func:`run_eval`) under ``out_dir`` (module docstring); returns the
-    written paths. ``res`` loses its arrays (traces, frames) and keeps the paths instead."""
+    written paths. ``res`` loses its arrays (traces, frames) and keeps the paths instead. An
+    existing result of the same name is replaced only with ``overwrite``; otherwise this one is
+    written as ``<name>__run2`` (``__run3``, ...) and ``written["renamed_from"]`` says so."""
     from fp_adapter.eval_video import write_video
 
     out = Path(out_dir)
     labels = res.get("local_labels")
     spec_like = _NameSpec(res["task"], res["backend"], res["method"], res["variant"],
                           res.get("disturbance"), res.get("contact_gate_n"))
-    name = result_name(spec_like, res["policy"], labels, res.get("local_phi"),  # type: ignore[arg-type]
-                       res.get("local_train_backend"))
+    phi = res.get("phi_source", res.get("local_phi"))
+    name = result_name(spec_like, res.get("policy_label", res["policy"]), labels,  # type: ignore[arg-type]
+                       phi, res.get("local_train_backend"))
+    base, k = name, 1
+    while not overwrite and (out / f"{name}.json").exists():
+        k += 1
+        name = f"{base}__run{k}"
     res["name"] = name
     if command is None:
         argv = list(sys.argv)
@@ -490,6 +532,8 @@ def write_results(res: dict, out_dir: str | os.PathLike, command: str | None = N
     p = out / f"{name}.json"
     _write_json_atomic(p, res)
     written["result"] = str(p)
+    if name != base:
+        written["renamed_from"] = str(out / f"{base}.json")
     return written
 
 

@@ -28,13 +28,16 @@ image).
 (``reset``, ``select_action(batch)``, ``predict_action_chunk(batch)``: a LeRobot policy whose
 actions are absolute TCP poses [+ gripper]), ``infer`` (``infer(obs) -> dict``: an openpi / RISE-2
 style remote client), ``callable`` (a plain function of ``obs``). Optional attributes the runner
-honours: ``image_size`` (px, square renders), ``cameras`` (names to render), ``action_dt`` (s).
+honours: ``image_size`` (px, square renders), ``cameras`` (names to render), ``action_dt`` (s),
+``train_seeds`` (the layout seeds of its training demonstrations: evaluations warn when theirs
+overlap).
 """
 
 from __future__ import annotations
 
 import inspect
 import math
+import threading
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
@@ -209,7 +212,10 @@ def derive_phi(obs: Mapping[str, Any], chunk: ActionChunk) -> np.ndarray:
     ts = np.linspace(t[0], t[-1], _PHI_SAMPLES) if t.shape[0] > 1 else np.full(_PHI_SAMPLES, t[0])
     idx = np.clip(np.searchsorted(t, ts), 0, t.shape[0] - 1)
     pos = poses[idx, :3] - p0[:3]
-    q = poses[idx, 3:] / np.linalg.norm(poses[idx, 3:], axis=1, keepdims=True)
+    qn = np.linalg.norm(poses[idx, 3:], axis=1, keepdims=True)
+    if not np.all(np.isfinite(qn)) or np.any(qn < 1e-6):
+        raise ChunkError("malformed", "a quaternion of the chunk is zero or not finite")
+    q = poses[idx, 3:] / qn
     R0 = quat_to_matrix(p0[3:] / np.linalg.norm(p0[3:]))
     rot = matrices_to_rotvecs(quats_to_matrices(q) @ R0.T)
     img = np.zeros(_PHI_POOL * _PHI_POOL * 3)
@@ -242,7 +248,9 @@ class GlobalPolicyAdapter:
         self.action_dt = float(getattr(target, "action_dt", DEFAULT_ACTION_DT))
         self.image_size = getattr(target, "image_size", None)
         self.cameras = getattr(target, "cameras", None)
+        self.train_seeds = getattr(target, "train_seeds", None)
         self.phi_derived = False
+        self.first_chunk: ActionChunk | None = None
 
     def reset(self) -> None:
         """Forget the episode (calls the target's ``reset()`` when it has one)."""
@@ -483,6 +491,31 @@ def register_module_policies(module: ModuleType, register, name: str | None = No
 
 
 # -- validation ---------------------------------------------------------------------------------
+def _first_call(adapter: GlobalPolicyAdapter, obs: Observation,
+                deadline_s: float) -> tuple[bool, Any, BaseException | None, float]:
+    """Run ``adapter(obs)`` in a daemon thread and wait for it at most ``deadline_s`` (s).
+    Returns ``(finished, chunk, error, elapsed_s)``. A call still running at the deadline is
+    abandoned: Python cannot stop a thread, so it runs on in the background (a daemon: it never
+    keeps the process alive) and its result is ignored."""
+    box: dict[str, Any] = {}
+
+    def run() -> None:
+        t0 = time.perf_counter()
+        try:
+            box["chunk"] = adapter(obs)
+        except BaseException as exc:  # noqa: BLE001 - reported by the caller
+            box["error"] = exc
+        box["elapsed"] = time.perf_counter() - t0
+
+    th = threading.Thread(target=run, name="fp-validate-first-inference", daemon=True)
+    t0 = time.perf_counter()
+    th.start()
+    th.join(deadline_s)
+    if "elapsed" not in box:
+        return False, None, None, time.perf_counter() - t0
+    return True, box.get("chunk"), box.get("error"), float(box["elapsed"])
+
+
 def validate_policy(adapter: GlobalPolicyAdapter, obs: Observation, source: str,
                     deadline_s: float = 1.0,
                     workspace: tuple[tuple[float, ...], tuple[float, ...]] | None = None,
@@ -491,24 +524,30 @@ def validate_policy(adapter: GlobalPolicyAdapter, obs: Observation, source: str,
     (s) and return a chunk with finite values, unit quaternions, strictly increasing time stamps
     ending after ``obs.t``, positions inside ``workspace`` (m, world), and a finite phi. Raises
     :class:`PluginError` naming ``source``, the policy and the problem; returns a summary
-    (waypoints, horizon_s, inference_s, phi_dim, phi_derived)."""
+    (waypoints, horizon_s, inference_s, phi_dim, phi_derived); the checked chunk (with its phi)
+    is kept as ``adapter.first_chunk``.
+
+    The inference runs in a daemon thread that is abandoned at the deadline (a hung policy
+    cannot hang the caller; the error says so). A finished call's output is checked before its
+    duration, so an output that is both late and malformed is reported as malformed."""
     label = adapter.label
     try:
         adapter.reset()
     except Exception as exc:
         raise PluginError(source, label, f"reset() raised {type(exc).__name__}: {exc}") from exc
-    t0 = time.perf_counter()
-    try:
-        chunk = adapter(obs)
-    except ChunkError as exc:
-        raise PluginError(source, label, f"{adapter.call_name}() output: {exc}") from exc
-    except Exception as exc:
-        raise PluginError(source, label, f"{adapter.call_name}() raised {type(exc).__name__}: "
-                                         f"{exc}") from exc
-    elapsed = time.perf_counter() - t0
-    if elapsed > deadline_s:
-        raise PluginError(source, label, f"first inference took {elapsed:.2f} s, more than the "
-                                         f"validation deadline of {deadline_s:.2f} s (--deadline)")
+    done, chunk, error, elapsed = _first_call(adapter, obs, deadline_s)
+    if not done:
+        raise PluginError(source, label, f"first inference did not finish within the validation "
+                                         f"deadline of {deadline_s:.2f} s (--deadline): abandoned "
+                                         f"it (its thread cannot be stopped and is left running "
+                                         f"in the background)")
+    if isinstance(error, ChunkError):
+        raise PluginError(source, label, f"{adapter.call_name}() output: {error}") from error
+    if isinstance(error, Exception):
+        raise PluginError(source, label, f"{adapter.call_name}() raised {type(error).__name__}: "
+                                         f"{error}") from error
+    if error is not None:  # KeyboardInterrupt, SystemExit raised inside the policy
+        raise error
     try:
         ch = validate_chunk(chunk, workspace=workspace)
         if ch.t_obs > obs.t + 1e-6:
@@ -517,9 +556,13 @@ def validate_policy(adapter: GlobalPolicyAdapter, obs: Observation, source: str,
         resample_to_grid(ch, dt_exec)
     except ChunkError as exc:
         raise PluginError(source, label, f"{adapter.call_name}() output: {exc}") from exc
+    if elapsed > deadline_s:
+        raise PluginError(source, label, f"first inference took {elapsed:.2f} s, more than the "
+                                         f"validation deadline of {deadline_s:.2f} s (--deadline)")
     phi = ch.phi
     if phi is not None and phi.ndim != 1:
         raise PluginError(source, label, f"phi has shape {phi.shape}, expected a 1-D vector")
+    adapter.first_chunk = ch
     return {"waypoints": int(ch.t.shape[0]), "horizon_s": round(float(ch.t[-1] - obs.t), 4),
             "inference_s": round(elapsed, 4), "phi_dim": 0 if phi is None else int(phi.shape[0]),
             "phi_derived": adapter.phi_derived}

@@ -319,8 +319,9 @@ def _summary(path: str | os.PathLike, arrays: Mapping[str, np.ndarray]) -> dict[
 def label_episode(path: str | os.PathLike, method: str = "adaptive",
                   params: LabelParams = LabelParams(),
                   pm: pluggy.PluginManager | None = None) -> dict[str, Any]:
-    """Compute and write ``/labels/<method>`` of one episode (atomic replace); a summary dict."""
-    ep = load_episode(path)
+    """Compute and write ``/labels/<method>`` of one episode (atomic replace, also of broken old
+    labels); a summary dict."""
+    ep = load_episode(path, skip_labels={method})
     with _naming(path):
         arrays, attrs = compute_labels(ep, method, params, pm)
     write_labels(path, method, arrays, attrs)
@@ -354,13 +355,14 @@ def label_dir(directory: str | os.PathLike, method: str = "adaptive",
               pm: pluggy.PluginManager | None = None) -> dict[str, Any]:
     """Label every episode of ``directory`` with ``method`` (all computed before any is written;
     each write is atomic); returns ``{dir, method, episodes, labels, modes, files}`` (mode counts
-    summed over episodes)."""
+    summed over episodes). Existing ``method`` labels are replaced, broken ones included (they
+    are not read); broken labels of another method stop the run, naming file and field."""
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; methods are {list(METHODS)}")
     # Compute every episode's labels first: a broken episode or plug-in then writes nothing.
     computed = []
     for p in _episodes(directory):
-        ep = load_episode(p)
+        ep = load_episode(p, skip_labels={method})
         with _naming(p):
             computed.append((p, *compute_labels(ep, method, params, pm)))
     files = []

@@ -314,9 +314,23 @@ class Group:
         return float(np.mean(v)) if v else None
 
 
+def _policy(r: Mapping[str, Any]) -> str:
+    """The policy a row names: ``policy_label`` (the reference / installed name or the plug-in
+    file's stem) where the result has it, else ``policy`` (older results)."""
+    return str(r.get("policy_label") or r["policy"])
+
+
+def _phi(r: Mapping[str, Any]) -> str | None:
+    """The phi the local policy was fed: ``phi_source`` where recorded, else the checkpoint's
+    ``local_phi`` (older results); ``derived`` by default for force-policy."""
+    if r["method"] != "force-policy":
+        return None
+    return str(r.get("phi_source") or r.get("local_phi") or "derived")
+
+
 def _group_key(r: Mapping[str, Any]) -> tuple:
-    phi = r.get("local_phi") or ("derived" if r["method"] == "force-policy" else None)
-    return (r["task"], r["backend"], r["method"], r["policy"], r["privileged"], r["local_labels"],
+    phi = _phi(r)
+    return (r["task"], r["backend"], r["method"], _policy(r), r["privileged"], r["local_labels"],
             r["local_train_backend"], phi, r.get("contact_gate_n"), r["variant"],
             json.dumps(r["disturbance"], sort_keys=True))
 
@@ -340,10 +354,10 @@ def group_results(results: Sequence[Mapping[str, Any]]) -> list[Group]:
         g = groups.get(key)
         if g is None:
             g = groups[key] = Group(
-                task=r["task"], backend=r["backend"], method=r["method"], policy=r["policy"],
+                task=r["task"], backend=r["backend"], method=r["method"], policy=_policy(r),
                 privileged=r["privileged"], labels=r["local_labels"],
                 train_backend=r["local_train_backend"],
-                phi=r.get("local_phi") or ("derived" if r["method"] == "force-policy" else None),
+                phi=_phi(r),
                 gate_n=r.get("contact_gate_n"),
                 variant=r["variant"],
                 disturbance=r["disturbance"], stage_names=names)
@@ -696,6 +710,16 @@ def _notes(groups: Sequence[Group], runs: Sequence[Mapping[str, Any]], shown: se
                          f"{' ...' if len(rep) > 10 else ''}: deterministic reruns count twice "
                          "and narrow the CI.")
     for i, r in enumerate(runs, start=1):
+        fell_back = sum("local_fallback" in tr for tr in r["per_trial"])
+        if fell_back:
+            notes.append(f"R{i}: {fell_back} trial(s) whose local policy never produced a valid "
+                         f"output, scored as failures of {r['method']}.")
+        if r.get("local_inference_errors"):
+            notes.append(f"R{i}: {r['local_inference_errors']} local inference error(s).")
+        if r.get("policy_stops"):
+            notes.append(f"R{i}: {r['policy_stops']} trial(s) stopped by a failing policy.")
+        if r.get("seed_warning"):
+            notes.append(f"R{i}: {r['seed_warning']}.")
         bad = _summary_mismatch(r)
         if bad:
             notes.append(f"R{i}: summary disagrees with its trials ({'; '.join(bad)}); tables use"
@@ -711,7 +735,7 @@ def _index(runs: Sequence[Mapping[str, Any]]) -> str:
              "Variant | Disturbed | n | Seed | Wall (s) |", "|" + ":--|" * 12]
     for i, r in enumerate(runs, start=1):
         cells = [f"R{i}", Path(str(r.get("_source", "-"))).name, r["task"], r["backend"],
-                 r["method"], r["policy"], r["local_labels"] or "–", r["variant"],
+                 r["method"], _policy(r), r["local_labels"] or "–", r["variant"],
                  "yes" if r["disturbance"] else "no", str(r["trials"]), str(r["seed"]),
                  f"{float(r['wall_s']):.0f}"]
         lines.append("| " + " | ".join(_cell(c) for c in cells) + " |")

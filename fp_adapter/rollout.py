@@ -29,9 +29,17 @@ metrics averaged over trials (push-and-flip: ``pushed_distance_cm``, ``max_tilt_
 ``max_contact_force_n`` (largest F/T force norm over all trials, N), ``faults`` (controller fault
 latches + rejected commands, summed), ``scheduler_faults`` (inference errors, rejected chunks,
 deadline misses, summed), ``inference_s_mean``, ``latency``, ``sim_s``, ``wall_s``, ``per_trial``
-and ``note``; with a local policy also ``local_authority_fraction`` (share of the 50 Hz steps
-under local authority) and ``local`` (its call / clip counts). ``trace=True`` keeps a 50 Hz trace
-per trial (``t``, ``wrench``, ``tcp_pose``, ``authority``) under the key ``trace`` of each trial.
+and ``note``; ``global_inference_failures`` (global calls that raised, were rejected or came
+late), ``local_inference_errors`` (local calls that raised or were rejected; 0 without a local
+policy) and ``policy_stops`` (trials stopped because a policy kept failing for
+``SchedulerConfig.fail_stop_s``: the trial's ``stop_reason`` says which and why) in every result;
+with a local policy also ``local_authority_fraction`` (share of the 50 Hz steps under local
+authority), ``local`` (its call / clip counts), ``local_latency_ms`` (``p50`` / ``p95`` of the
+wall time of its calls inside the rollout, ms, pooled over trials) and ``local_fallback_trials``.
+A force-policy trial whose local policy never produced a valid output is scored as a failure of
+the method: every stage 0 and ``success`` False, with ``stages_measured`` and the reason in
+``local_fallback``. ``trace=True`` keeps a 50 Hz trace per trial (``t``, ``wrench``,
+``tcp_pose``, ``authority``) under the key ``trace`` of each trial.
 """
 
 from __future__ import annotations
@@ -53,7 +61,6 @@ __all__ = [
     "METHOD",
     "METHODS",
     "scheduler_config",
-    "TASK_ALIASES",
     "RolloutConfig",
     "PrivilegedFeed",
     "resolve_task",
@@ -74,7 +81,6 @@ METHOD_NOTES = {
     "force-policy": "global policy + local force policy through the scheduler and router, "
                     "hybrid force-position control on the axes the local mask engages",
 }
-TASK_ALIASES = {"flip": "push-and-flip"}
 _SCHED_FAULT_KEYS = ("inference_errors", "malformed", "nonfinite", "workspace", "infeasible",
                      "deadline_misses", "command_errors")
 _BUILTIN_BACKENDS = ("pybullet", "sapien")
@@ -151,15 +157,12 @@ class PrivilegedFeed:
 
 
 def resolve_task(name: str, pm=None) -> str:
-    """The registered task name for ``name`` (``flip`` -> ``push-and-flip``)."""
+    """The registered task name for ``name`` (``flip`` -> ``push-and-flip``): the one resolver
+    of ``sims.tasks`` over the plug-in registry's tasks."""
     from fp_adapter.plugin_manager import registrations
+    from sims.tasks import resolve_task_name
 
-    name = TASK_ALIASES.get(name, name)
-    tasks = registrations("tasks", pm)
-    if name not in tasks:
-        raise ValueError(f"unknown task {name!r}; tasks are "
-                         f"{', '.join(sorted(tasks) + sorted(TASK_ALIASES))}")
-    return name
+    return resolve_task_name(name, registrations("tasks", pm))
 
 
 def make_env(task: str, backend: str, image_size: int = 128,
@@ -250,8 +253,9 @@ def run_trial(policy: Any, env: Any, seed: int, config: RolloutConfig,
     if feed is not None:
         feed.robot = robot
     timed = _Timed(policy)
+    timed_local = None if local is None else _Timed(local)
     c = config.scheduler
-    sched = Scheduler(timed, local_policy=local, config=c,
+    sched = Scheduler(timed, local_policy=timed_local, config=c,
                       obs_fn=lambda t: robot.observation())
     lat, llat = config.latency_s, config.local_latency_s
     runner = SimulatedRunner(sched, global_latency=None if lat is None else (lambda i: lat),
@@ -264,6 +268,7 @@ def run_trial(policy: Any, env: Any, seed: int, config: RolloutConfig,
     rejections = 0
     messages: list[str] = []
     fault = None
+    stop_reason = None
     per_exec = int(round(c.dt_exec / c.dt_control))
     trace = _Trace() if config.trace else None
     local_steps = steps = 0
@@ -272,6 +277,9 @@ def run_trial(policy: Any, env: Any, seed: int, config: RolloutConfig,
         while True:
             r = robot.read()
             out = sched.tick(r.t, r.tcp_pose, r.tcp_twist, r.wrench)
+            if sched.stop_reason is not None:  # a policy kept failing: don't run blind
+                stop_reason = f"t={r.t:.3f}s {sched.stop_reason}"
+                break
             if k % per_exec == 0:  # the 50 Hz execution steps
                 steps += 1
                 local_steps += out.authority == "local"
@@ -310,9 +318,13 @@ def run_trial(policy: Any, env: Any, seed: int, config: RolloutConfig,
         "max_contact_force_n": round(robot.max_force_n, 3),
         **env.task.metrics(env.be),
         "controller_fault": fault,
+        "stop_reason": stop_reason,
         "command_rejections": rejections,
-        "fault_messages": ([fault] if fault else []) + messages,
+        "fault_messages": ([fault] if fault else []) + ([stop_reason] if stop_reason else [])
+        + messages,
         "scheduler": stats,
+        "global_inference_failures": int(stats["global_failed"] + stats["global_late"]),
+        "local_inference_errors": int(stats["local_failed"]),
         "inference_calls": len(timed.durations),
         "inference_s_mean": round(float(np.mean(timed.durations)), 5) if timed.durations else None,
     }
@@ -324,9 +336,36 @@ def run_trial(policy: Any, env: Any, seed: int, config: RolloutConfig,
         res["local_authority_fraction"] = round(local_steps / max(steps, 1), 4)
         res["local"] = {key: int(getattr(local, key)) for key in
                         ("calls", "vision_updates", "wrench_clips") if hasattr(local, key)}
+        ms = 1e3 * np.asarray(timed_local.durations, float)
+        res["local_latency_ms"] = _quantiles_ms(ms)
+        res["local_call_ms"] = ms  # raw, pooled and dropped by summarize()
+        if stats["local_valid"] == 0:
+            _score_as_method_failure(res, sched)
     if trace is not None:
         res["trace"] = trace.arrays()
     return res
+
+
+def _quantiles_ms(ms: np.ndarray) -> dict:
+    """``{"p50", "p95", "calls"}`` of call durations ``ms`` (milliseconds; None when empty)."""
+    if ms.size == 0:
+        return {"p50": None, "p95": None, "calls": 0}
+    return {"p50": round(float(np.percentile(ms, 50)), 3),
+            "p95": round(float(np.percentile(ms, 95)), 3), "calls": int(ms.size)}
+
+
+def _score_as_method_failure(res: dict, sched: Scheduler) -> None:
+    """A force-policy trial whose local policy never produced a valid output ran the global
+    policy alone: it is scored as a failure of the method (every stage 0, ``success`` False),
+    with the stages the robot reached kept under ``stages_measured`` and the reason under
+    ``local_fallback``."""
+    last = next((e[2] for e in reversed(sched.events) if e[2].startswith("local ")), "no call")
+    res["local_fallback"] = (f"the local policy produced no valid output in "
+                             f"{sched.stats['local_launched']} calls (last: {last}): the global "
+                             f"policy ran alone, scored as a failure of force-policy")
+    res["stages_measured"] = res["stages"]
+    res["stages"] = dict.fromkeys(res["stages"], 0.0)
+    res["success"] = False
 
 
 def summarize(trials: list[dict], config: RolloutConfig, policy: str = "",
@@ -335,7 +374,8 @@ def summarize(trials: list[dict], config: RolloutConfig, policy: str = "",
     names = stage_names or tuple(trials[0]["stages"])
     stages = {n: round(float(np.mean([tr["stages"][n] for tr in trials])), 4) for n in names}
     skip = ("seed", "sim_s", "wall_s", "max_contact_force_n", "command_rejections",
-            "inference_calls", "inference_s_mean", "local_authority_fraction")
+            "inference_calls", "inference_s_mean", "local_authority_fraction",
+            "global_inference_failures", "local_inference_errors")
     metric_keys = list(dict.fromkeys(
         k for tr in trials for k, v in tr.items()
         if k not in skip and isinstance(v, (int, float)) and not isinstance(v, bool)))
@@ -362,6 +402,10 @@ def summarize(trials: list[dict], config: RolloutConfig, policy: str = "",
         "faults": int(sum((tr["controller_fault"] is not None) + tr["command_rejections"]
                           for tr in trials)),
         "scheduler_faults": sched_faults,
+        "global_inference_failures": int(sum(tr.get("global_inference_failures", 0)
+                                             for tr in trials)),
+        "local_inference_errors": int(sum(tr.get("local_inference_errors", 0) for tr in trials)),
+        "policy_stops": int(sum(tr.get("stop_reason") is not None for tr in trials)),
         "inference_s_mean": round(float(np.mean(lat)), 5) if lat else None,
         "latency": "measured" if config.latency_s is None else config.latency_s,
         "sim_s": round(sum(tr["sim_s"] for tr in trials), 3),
@@ -373,6 +417,10 @@ def summarize(trials: list[dict], config: RolloutConfig, policy: str = "",
         out["local_authority_fraction"] = round(float(np.mean(
             [tr["local_authority_fraction"] for tr in trials])), 4)
         out["local_wrench_clips"] = int(sum(tr["local"].get("wrench_clips", 0) for tr in trials))
+        out["local_fallback_trials"] = int(sum("local_fallback" in tr for tr in trials))
+        raw = [np.asarray(tr.pop("local_call_ms"), float) for tr in trials if "local_call_ms" in tr]
+        if raw:
+            out["local_latency_ms"] = _quantiles_ms(np.concatenate(raw))
     return out
 
 

@@ -26,8 +26,17 @@ its launch time and its result is released ``latency`` seconds later; replays, b
 
 **Faults.** An inference exception, a malformed or non-finite output, a chunk outside the
 workspace or a result later than its deadline never reaches the controller: it is counted in
-:attr:`Scheduler.stats`, logged (``logging`` and :attr:`Scheduler.events`), and execution continues
-on the last valid plan, then holds its final pose.
+:attr:`Scheduler.stats` (per kind: ``global_failed`` / ``local_failed`` for raised or rejected
+outputs, ``global_late`` / ``local_late`` for deadline misses), logged (``logging`` and
+:attr:`Scheduler.events`), and execution continues on the last valid plan, then holds its final
+pose. A result both late and malformed is reported as malformed (the malformation is the bug to
+fix). After ``n`` consecutive failures of a policy its next launch waits
+``min(retry_s * 2**(n-1), retry_max_s)`` (exponential back-off, so that a failing policy server is
+not hammered; the normal launch rules apply on top); a late result adds no wait (its call already
+took longer than the deadline) but counts in the streak. A policy that has produced nothing valid for
+``fail_stop_s`` since its first failure in a row (or whose call has not returned for that long)
+sets :attr:`Scheduler.stop_reason`: nothing more is launched, execution holds the last valid plan
+and the caller ends the run (the rollout stops the trial and records the reason).
 
 Times are float64 seconds of the episode clock; poses ``[x, y, z, qw, qx, qy, qz]`` in the world;
 twists ``[v, w]`` and wrenches ``[f, m]`` (robot on environment, about the TCP) in world axes unless
@@ -91,6 +100,7 @@ __all__ = [
     "Request",
     "SimulatedRunner",
     "ThreadedRunner",
+    "validate_local_action",
 ]
 
 log = logging.getLogger("fp_adapter.scheduler")
@@ -178,9 +188,11 @@ class SchedulerConfig:
     ``blend_s``: the DTW mode cross-fades from the plan being executed into each aligned global
     chunk over this time (s; 0: the paper's dropout alone); about the typical interval between
     chunks, so that a chunk is fully joined before the next one arrives. ``lookahead``:
-    waypoints the planner may aim at when it lags. ``frame_tolerance``: rad; the force frame sent
-    to the controller changes only beyond it (each change restarts the controller's force loop
-    from the measured wrench). ``command``: extra
+    waypoints the planner may aim at when it lags. ``retry_s`` / ``retry_max_s``: first and
+    largest back-off (s) after a failed inference; ``fail_stop_s``: how long (s) a policy may keep
+    failing before :attr:`Scheduler.stop_reason` stops the run. ``frame_tolerance``: rad; the
+    force frame sent to the controller changes only beyond it (each change restarts the
+    controller's force loop from the measured wrench). ``command``: extra
     :class:`MotionForceCommand` fields (impedance, max contact wrench, ...).
     """
 
@@ -195,6 +207,8 @@ class SchedulerConfig:
     local_deadline_s: float = 0.06
     local_timeout_s: float = 0.1
     retry_s: float = 0.1
+    retry_max_s: float = 2.0
+    fail_stop_s: float = 3.0
     history_hz: float = 200.0
     history_s: float = 0.5
     dtw_weights: DTWWeights = field(default_factory=DTWWeights)
@@ -219,6 +233,10 @@ class SchedulerConfig:
         if abs(ratio - round(ratio)) > 1e-6:
             raise ValueError(f"dt_exec {self.dt_exec} s is not a multiple of dt_control "
                              f"{self.dt_control} s")
+        if not (0 < self.retry_s <= self.retry_max_s and self.fail_stop_s > 0):
+            raise ValueError(f"need 0 < retry_s <= retry_max_s and fail_stop_s > 0 (s), got "
+                             f"retry_s={self.retry_s}, retry_max_s={self.retry_max_s}, "
+                             f"fail_stop_s={self.fail_stop_s}")
 
 
 @dataclass(frozen=True)
@@ -261,7 +279,38 @@ _STAT_KEYS = (
     "global_launched", "global_received", "global_applied", "local_launched", "local_received",
     "local_applied", "inference_errors", "malformed", "nonfinite", "workspace", "deadline_misses",
     "retimed", "infeasible", "superseded", "hold_steps", "command_errors", "planner_failures",
-    "router_switches")
+    "router_switches", "global_valid", "local_valid", "global_failed", "local_failed",
+    "global_late", "local_late")
+
+
+def validate_local_action(act: Any, max_wrench: np.ndarray) -> dict[str, np.ndarray]:
+    """Check a local policy's output: a :class:`LocalAction` with a (4,) unit quaternion
+    ``frame``, (6,) ``mask_prob`` in [0, 1] and a (6,) ``wrench`` within ``+-max_wrench`` (N,
+    N*m), all finite. Returns those three as float arrays (the frame normalised); raises
+    :class:`ChunkError` naming the field. The motion chunk is checked by the caller."""
+    if not isinstance(act, LocalAction):
+        raise ChunkError("malformed", f"expected a LocalAction, got {type(act).__name__}")
+    vals = {}
+    for name, n in (("frame", 4), ("mask_prob", 6), ("wrench", 6)):
+        try:
+            a = np.array(getattr(act, name), dtype=float).reshape(-1)
+        except (TypeError, ValueError) as exc:
+            raise ChunkError("malformed", f"{name} is not numeric") from exc
+        if a.shape != (n,):
+            raise ChunkError("malformed", f"{name} has {a.size} values, expected {n}")
+        if not np.all(np.isfinite(a)):
+            raise ChunkError("nonfinite", f"{name} contains NaN or inf")
+        vals[name] = a
+    if np.any(vals["mask_prob"] < 0) or np.any(vals["mask_prob"] > 1):
+        raise ChunkError("malformed", "mask probabilities outside [0, 1]")
+    if np.any(np.abs(vals["wrench"]) > max_wrench):
+        raise ChunkError("malformed", f"reference wrench {vals['wrench'].round(2).tolist()} "
+                                      f"beyond the max contact wrench")
+    if abs(np.linalg.norm(vals["frame"]) - 1.0) > 0.1:
+        raise ChunkError("malformed", f"frame quaternion norm "
+                                      f"{np.linalg.norm(vals['frame']):.3f} is not 1")
+    vals["frame"] = quat_normalize(vals["frame"])
+    return vals
 
 
 class Scheduler:
@@ -308,6 +357,9 @@ class Scheduler:
             self._fb: tuple | None = None
             self._phi = None
             self._global_end = -math.inf
+            self._streak = {"global": 0, "local": 0}
+            self._fail_since: dict[str, float | None] = {"global": None, "local": None}
+            self.stop_reason: str | None = None
         self.events.clear()
         self.merger.reset()
         self._local_merger.reset()
@@ -351,7 +403,8 @@ class Scheduler:
         """Whether a ``kind`` (``global``/``local``) inference should start at time ``t`` (s)."""
         c = self.config
         with self._lock:
-            if self._inflight[kind] is not None or t < self._next_allowed[kind] or self._fb is None:
+            if (self._inflight[kind] is not None or t < self._next_allowed[kind]
+                    or self._fb is None or self.stop_reason is not None):
                 return False
             if kind == "local":
                 return t - self._last_launch["local"] >= c.dt_exec - 1e-9
@@ -388,22 +441,31 @@ class Scheduler:
             if self._inflight[req.kind] is req:
                 self._inflight[req.kind] = None
             missed = req.missed
+        kind = req.kind
         if error is not None:
             self._count("inference_errors")
-            with self._lock:
-                self._next_allowed[req.kind] = t_done + c.retry_s
-            self._event(t_done, "inference_error",
-                        f"{req.kind} policy raised {type(error).__name__}: {error}")
+            msg = f"{kind} policy raised {type(error).__name__}: {error}"
+            self._event(t_done, "inference_error", msg)
+            self._failed(kind, t_done, f"{kind}_failed", msg)
             return False
         if missed or t_done - req.t_launch > deadline + 1e-9:
             if not missed:
                 self._count("deadline_misses")
-            self._event(t_done, "deadline_miss", f"{req.kind} result {t_done - req.t_launch:.3f} s "
-                                                 f"after launch (deadline {deadline:.3f} s): dropped")
+            bad = self._malformation(req, result)
+            if bad is not None:  # late and malformed: the malformation is what to report
+                self._count(bad.kind)
+                msg = f"{kind} output rejected: {bad} (and {t_done - req.t_launch:.3f} s late)"
+                self._event(t_done, f"{bad.kind}_output", msg)
+                self._failed(kind, t_done, f"{kind}_failed", msg)
+                return False
+            msg = (f"{kind} result {t_done - req.t_launch:.3f} s after launch (deadline "
+                   f"{deadline:.3f} s): dropped")
+            self._event(t_done, "deadline_miss", msg)
+            self._failed(kind, t_done, f"{kind}_late", msg, backoff=False)
             return False
-        self._count(f"{req.kind}_received")
+        self._count(f"{kind}_received")
         try:
-            if req.kind == "global":
+            if kind == "global":
                 grid = self._prepare_chunk(result, req, t_done)
                 with self._lock:
                     if self._pending_global is not None:
@@ -415,9 +477,49 @@ class Scheduler:
                     self._pending_local = loc
         except ChunkError as exc:
             self._count(exc.kind)
-            self._event(t_done, f"{exc.kind}_output", f"{req.kind} output rejected: {exc}")
+            msg = f"{kind} output rejected: {exc}"
+            self._event(t_done, f"{exc.kind}_output", msg)
+            self._failed(kind, t_done, f"{kind}_failed", msg)
             return False
+        with self._lock:
+            self.stats[f"{kind}_valid"] += 1
+            self._streak[kind] = 0
+            self._fail_since[kind] = None
         return True
+
+    def _malformation(self, req: Request, result: Any) -> ChunkError | None:
+        """What is malformed in ``result`` (cheap checks only, no re-timing), or None."""
+        try:
+            if req.kind == "local":
+                validate_local_action(result, self._max_wrench)
+                result = result.motion
+            validate_chunk(result, workspace=self.config.workspace)
+        except ChunkError as exc:
+            return exc
+        return None
+
+    def _failed(self, kind: str, t: float, stat: str, msg: str, backoff: bool = True) -> None:
+        """Count a failed ``kind`` inference at ``t`` (s), back off its next launch (not after a
+        late result: that call already took longer than its deadline) and stop the run once the
+        policy has been failing for ``fail_stop_s`` (module docstring)."""
+        c = self.config
+        with self._lock:
+            self.stats[stat] += 1
+            self._streak[kind] += 1
+            n = self._streak[kind]
+            since = self._fail_since[kind]
+            if since is None:
+                since = self._fail_since[kind] = t
+            if backoff:
+                wait = min(c.retry_s * 2.0 ** (n - 1), c.retry_max_s)
+                self._next_allowed[kind] = max(self._next_allowed[kind], t + wait)
+            stop = self.stop_reason is None and t - since >= c.fail_stop_s - 1e-9
+            if stop:
+                self.stop_reason = (f"the {kind} policy kept failing for {t - since:.2f} s "
+                                    f"({n} failures in a row, limit fail_stop_s = "
+                                    f"{c.fail_stop_s:g} s); last: {msg}")
+        if stop:
+            self._event(t, "policy_failing", self.stop_reason, logging.ERROR)
 
     def check_deadlines(self, t: float) -> None:
         """Count (once) every inference still running past its deadline at ``t`` (s); its result
@@ -430,9 +532,17 @@ class Scheduler:
                 if late:
                     req.missed = True
                     self.stats["deadline_misses"] += 1
+                hung = (req is not None and self.stop_reason is None
+                        and t - req.t_launch >= c.fail_stop_s - 1e-9)
+                if hung:
+                    self.stop_reason = (f"the {kind} inference launched at {req.t_launch:.3f} s "
+                                        f"has not returned for {t - req.t_launch:.2f} s (limit "
+                                        f"fail_stop_s = {c.fail_stop_s:g} s)")
             if late:
                 self._event(t, "deadline_miss", f"{kind} inference launched at "
                                                 f"{req.t_launch:.3f} s exceeded {dl:.3f} s")
+            if hung:
+                self._event(t, "policy_failing", self.stop_reason, logging.ERROR)
 
     def _prepare_chunk(self, chunk: Any, req: Request, t_done: float) -> GridChunk:
         c = self.config
@@ -468,32 +578,9 @@ class Scheduler:
         return grid
 
     def _prepare_local(self, act: Any, req: Request, t_done: float) -> _LocalResult:
-        if not isinstance(act, LocalAction):
-            raise ChunkError("malformed", f"expected a LocalAction, got {type(act).__name__}")
-        vals = {}
-        for name, n in (("frame", 4), ("mask_prob", 6), ("wrench", 6)):
-            try:
-                a = np.array(getattr(act, name), dtype=float).reshape(-1)
-            except (TypeError, ValueError) as exc:
-                raise ChunkError("malformed", f"{name} is not numeric") from exc
-            if a.shape != (n,):
-                raise ChunkError("malformed", f"{name} has {a.size} values, expected {n}")
-            if not np.all(np.isfinite(a)):
-                raise ChunkError("nonfinite", f"{name} contains NaN or inf")
-            vals[name] = a
-        if np.any(vals["mask_prob"] < 0) or np.any(vals["mask_prob"] > 1):
-            raise ChunkError("malformed", "mask probabilities outside [0, 1]")
-        if np.any(np.abs(vals["wrench"]) > self._max_wrench):
-            raise ChunkError("malformed", f"reference wrench {vals['wrench'].round(2).tolist()} "
-                                          f"beyond the max contact wrench")
-        try:
-            qf = quat_normalize(vals["frame"])
-        except ValueError as exc:
-            raise ChunkError("malformed", "frame is not a quaternion") from exc
-        if abs(np.linalg.norm(vals["frame"]) - 1.0) > 0.1:
-            raise ChunkError("malformed", "frame quaternion norm is not 1")
+        vals = validate_local_action(act, self._max_wrench)
         chunk = self._prepare_chunk(act.motion, req, t_done)
-        frame_world = quat_normalize(quat_multiply(req.obs.tcp_pose[3:], qf))
+        frame_world = quat_normalize(quat_multiply(req.obs.tcp_pose[3:], vals["frame"]))
         return _LocalResult(float(act.t_obs), vals["mask_prob"], vals["wrench"], frame_world, chunk)
 
     # -- execution side (the control thread) ---------------------------------------------------

@@ -12,7 +12,9 @@
 * **Every epoch** (rank 0): validation losses and metrics (:func:`evaluate`), then
   ``CKPT_DIR/model.safetensors`` + ``config.json`` (:mod:`fp_adapter.local_checkpoint`),
   ``train_state.safetensors`` + ``train_state.json`` (AdamW moments, epoch, step, history) for
-  ``resume``, ``metrics.json`` and ``loss_curves.png``; all atomic, so an interrupted run resumes
+  ``resume``, ``metrics.json`` and ``loss_curves.png``; ``config.json``'s ``training`` records
+  the split and ``demo_seeds`` (the layout seeds of every episode used, training and validation
+  split, so that evaluations can warn on overlap); all atomic, so an interrupted run resumes
   from its last finished epoch with the same result as an uninterrupted one (the shuffles, image
   shifts, phi ages and MIP noise of epoch ``e`` come from ``seed`` and ``e`` alone).
 * **DDP**: under ``torchrun`` (``WORLD_SIZE`` > 1) each process joins the group (NCCL on CUDA,
@@ -61,6 +63,7 @@ from fp_adapter.local_policy import (
     LossWeights,
     local_policy_losses,
 )
+from fp_adapter.seeds import episode_seeds
 
 __all__ = ["TrainConfig", "train", "evaluate", "plot_curves", "PolicyWithLoss", "dist_env"]
 
@@ -409,6 +412,7 @@ def train(data_dir: str | os.PathLike, out_dir: str | os.PathLike,
         "settings": cfg.to_dict(), "world_size": world,
         "split": {"train": [p.name for p in train_paths], "val": [p.name for p in val_paths]},
         "data_dir": str(Path(data_dir).resolve()), **_demo_origin(train_paths),
+        "demo_seeds": episode_seeds([*train_paths, *val_paths]),
         "train_samples": len(train_ds),
         "val_samples": 0 if val_ds is None else len(val_ds)}
     val_metrics: dict[str, Any] = {}

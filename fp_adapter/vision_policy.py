@@ -19,9 +19,12 @@ without a validation set). A tqdm bar shows progress; ``loss.png`` plots the los
 
 **Checkpoint** (a directory): ``model.pt`` (the state dict, written with ``torch.save`` and read
 with ``torch.load(weights_only=True)``: no arbitrary unpickling) and ``config.json`` (architecture,
-normalisation, provenance and the SHA-256 of ``model.pt``), each written atomically (temp file,
-fsync, ``os.replace``; weights first, so a crash between the two leaves a hash mismatch that
-:func:`load_checkpoint` reports). Errors name the file and the field.
+normalisation, provenance, the SHA-256 of ``model.pt`` and ``checkpoint_sha256``, the hash of the
+config together with the weights: :func:`fp_adapter.local_checkpoint.checkpoint_digest`), each
+written atomically (temp file, fsync, ``os.replace``; weights first, so a crash between the two
+leaves a hash mismatch that :func:`load_checkpoint` reports). Loading bounds every size field
+(:data:`CONFIG_LIMITS`) and checks every tensor's shape against a network built on torch's
+``meta`` device before allocating the real one. Errors name the file and the field.
 """
 
 from __future__ import annotations
@@ -38,7 +41,16 @@ from pathlib import Path
 import numpy as np
 
 # One error type and one atomic writer for both kinds of checkpoint ("path: field: reason").
-from fp_adapter.local_checkpoint import CheckpointError, atomic_write
+from fp_adapter.local_checkpoint import (
+    HASH_FIELD,
+    CheckpointError,
+    atomic_write,
+    check_checkpoint_hash,
+    check_parameter_count,
+    checkpoint_digest,
+    config_bytes,
+    read_weights,
+)
 
 __all__ = [
     "CHECKPOINT_FORMAT",
@@ -58,6 +70,10 @@ CHECKPOINT_FORMAT = "fp_adapter.vision_global"
 CHECKPOINT_VERSION = 1
 WEIGHTS_FILE = "model.pt"
 CONFIG_FILE = "config.json"
+# Upper limits of the size fields (the shipped policy: 64 px, horizon 10, channels 16-32,
+# feature_dim 128, 0.1 M parameters); action_dt is in s.
+CONFIG_LIMITS: dict[str, float] = {"image_size": 512, "horizon": 1000, "channels": 1024,
+                                   "feature_dim": 4096, "action_dt": 10.0}
 
 
 
@@ -229,7 +245,9 @@ def save_checkpoint(out_dir: str | os.PathLike, model, cfg: VisionPolicyConfig,
     conf = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "weights": WEIGHTS_FILE,
             "weights_sha256": hashlib.sha256(data).hexdigest(), "config": asdict(cfg),
             **(extra or {})}
-    atomic_write(out / CONFIG_FILE, (json.dumps(conf, indent=1) + "\n").encode())
+    conf = json.loads(json.dumps(conf))  # exactly what a reader will see (tuples become lists)
+    conf[HASH_FIELD] = checkpoint_digest(conf, data)
+    atomic_write(out / CONFIG_FILE, config_bytes(conf))
     return out
 
 
@@ -289,8 +307,17 @@ def _read_config(cfg_path: Path) -> tuple[dict, VisionPolicyConfig]:
     if len(cfg.channels) != 4:
         raise CheckpointError(cfg_path, "config.channels", f"expected 4 layers, got "
                                                            f"{list(cfg.channels)}")
+    for key, limit in CONFIG_LIMITS.items():
+        v = getattr(cfg, key)
+        if max(v if isinstance(v, tuple) else (v,)) > limit:
+            shown = list(v) if isinstance(v, tuple) else v
+            raise CheckpointError(cfg_path, f"config.{key}", f"{shown} exceeds the limit of "
+                                                             f"{limit:g}")
     for key in ("weights", "weights_sha256"):
         _field(conf, key, str, cfg_path)
+    if Path(conf["weights"]).name != conf["weights"] or conf["weights"] in ("", ".", ".."):
+        raise CheckpointError(cfg_path, "weights", f"expected a file name beside {CONFIG_FILE}, "
+                                                   f"got {conf['weights']!r}")
     return conf, cfg
 
 
@@ -302,21 +329,23 @@ def load_checkpoint(path: str | os.PathLike):
     cfg_path = p if p.name == CONFIG_FILE else p / CONFIG_FILE
     conf, cfg = _read_config(cfg_path)
     w_path = cfg_path.parent / conf["weights"]
+    with torch.device("meta"):  # the shapes the config implies, without allocating
+        want = VisionMotorNet(cfg).state_dict()
+    check_parameter_count(cfg_path, "config", sum(v.numel() for v in want.values()))
     try:
-        data = w_path.read_bytes()
+        data = read_weights(w_path)
     except OSError as exc:
         raise CheckpointError(w_path, "file", f"unreadable ({exc.strerror or exc})") from None
     if hashlib.sha256(data).hexdigest() != conf["weights_sha256"]:
         raise CheckpointError(w_path, "sha256", f"does not match {CONFIG_FILE} "
                                                 f"(an interrupted or mixed write?)")
+    check_checkpoint_hash(cfg_path, conf, data)
     try:
         state = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
     except Exception as exc:
         raise CheckpointError(w_path, "file", f"not a weights-only torch file ({exc})") from None
     if not isinstance(state, dict):
         raise CheckpointError(w_path, "state_dict", f"expected a dict, got {type(state).__name__}")
-    model = VisionMotorNet(cfg)
-    want = model.state_dict()
     missing = sorted(set(want) - set(state))
     unexpected = sorted(set(state) - set(want))
     if missing or unexpected:
@@ -326,8 +355,12 @@ def load_checkpoint(path: str | os.PathLike):
         if not hasattr(state[k], "shape") or tuple(state[k].shape) != tuple(v.shape):
             raise CheckpointError(w_path, f"state_dict.{k}", f"shape "
                                   f"{tuple(getattr(state[k], 'shape', ()))}, expected {tuple(v.shape)}")
+        if state[k].dtype != v.dtype:
+            raise CheckpointError(w_path, f"state_dict.{k}", f"dtype {state[k].dtype}, expected "
+                                                             f"{v.dtype}")
         if not bool(torch.isfinite(state[k]).all()):
             raise CheckpointError(w_path, f"state_dict.{k}", "contains NaN or inf")
+    model = VisionMotorNet(cfg)
     model.load_state_dict(state)
     model.eval()
     return cfg, model, conf
@@ -346,11 +379,15 @@ class VisionGlobalPolicy:
         self.image_size = cfg.image_size
         self.cameras = (cfg.camera,)
         self.action_dt = cfg.action_dt
+        self.train_seeds: list[int] | None = None  # layout seeds of the training demos, if known
 
     @classmethod
     def from_checkpoint(cls, path: str | os.PathLike) -> VisionGlobalPolicy:
-        cfg, model, _ = load_checkpoint(path)
-        return cls(cfg, model)
+        cfg, model, conf = load_checkpoint(path)
+        pol = cls(cfg, model)
+        seeds = conf.get("training", {}).get("demo_seeds")
+        pol.train_seeds = None if seeds is None else [int(x) for x in seeds]
+        return pol
 
     def reset(self) -> None:
         """Stateless: nothing to forget."""
@@ -436,6 +473,7 @@ def train_vision_policy(demo_dir: str | os.PathLike, out_dir: str | os.PathLike,
     from tqdm import tqdm
 
     from fp_adapter.demonstrations import list_episodes, load_episode
+    from fp_adapter.seeds import episode_seeds
 
     s = settings
     t0 = time.perf_counter()
@@ -528,6 +566,7 @@ def train_vision_policy(demo_dir: str | os.PathLike, out_dir: str | os.PathLike,
                "params": int(sum(p.numel() for p in model.parameters()))}
     save_checkpoint(out, model, cfg, {"training": {
         **{k: v for k, v in asdict(s).items()}, "demos": str(demo_dir),
-        "episodes": [p.name for p in paths], "train_curve": train_curve, "val_curve": val_curve,
+        "episodes": [p.name for p in paths], "demo_seeds": episode_seeds(paths),
+        "train_curve": train_curve, "val_curve": val_curve,
         **{k: summary[k] for k in ("samples", "train_loss", "val_loss", "wall_s", "params")}}})
     return summary

@@ -7,9 +7,14 @@ load_plugin_file`); find its policy (:func:`fp_adapter.global_policy.find_candid
 error listing them, unless ``policy`` names one); build it with a
 :class:`~fp_adapter.global_policy.PolicyContext`; reset the task and validate the policy on the
 first observation (``deadline_s`` for the first inference; chunk shape, finite values, increasing
-time stamps, workspace); with ``local`` (a local-policy checkpoint) load it
-(:func:`load_local`) and run the method ``force-policy``, else the method ``method``; then
-:func:`fp_adapter.rollout.evaluate`. The simulator is closed on every path, errors included.
+time stamps, workspace; a policy still running at the deadline is abandoned); with ``local`` (a
+local-policy checkpoint) load it (:func:`load_local`), run it once on the same observation with
+the phi the global policy gave (:func:`validate_local`: a phi of the wrong size, an exception or an
+invalid output is an error naming what the checkpoint needs) and run the method
+``force-policy``, else the method ``method``; then :func:`fp_adapter.rollout.evaluate`. Trials use
+held-out test seeds by default (:data:`fp_adapter.seeds.TEST_SEED_START`); ``seed_warning`` says
+when they overlap the demonstrations of a trained component in use (:func:`seed_sources`). The
+simulator is closed on every path, errors included.
 """
 
 from __future__ import annotations
@@ -46,9 +51,21 @@ from fp_adapter.rollout import (
     make_env,
     resolve_task,
 )
+from fp_adapter.seeds import TEST_SEED_START, overlap_warning
 
 __all__ = ["WrapRequest", "wrap", "find_policy", "load_local", "local_summary", "pair_phi",
-           "policy_cameras", "policy_image_size", "save_plugin_package", "parse_options"]
+           "policy_cameras", "policy_image_size", "save_plugin_package", "parse_options",
+           "validate_local", "LocalPolicyMismatch", "seed_sources", "phi_source",
+           "LOCAL_THREADS"]
+
+#: Default torch intra-op threads of the local force policy: measured with a PyBullet rollout
+#: running beside it (``fp-adapter bench local-policy --loaded``, docs/evaluation.md), one thread
+#: keeps the 50 Hz step's p95 far below its 20 ms period where two collapse under load.
+LOCAL_THREADS = 1
+
+
+class LocalPolicyMismatch(ValueError):
+    """The local force policy cannot run on what the global policy supplies (one line)."""
 
 
 @dataclass(frozen=True)
@@ -62,7 +79,7 @@ class WrapRequest:
     local: str | None = None
     method: str | None = None
     trials: int = 1
-    seed: int = 0
+    seed: int = TEST_SEED_START
     latency_s: float | None = None
     deadline_s: float = 1.0
     options: dict = field(default_factory=dict)
@@ -86,11 +103,11 @@ class WrapRequest:
         return method
 
 
-def load_local(path: str, threads: int | None = 1):
+def load_local(path: str, threads: int | None = LOCAL_THREADS):
     """The local force policy of the checkpoint directory ``path``
-    (:class:`~fp_adapter.local_inference.LocalForcePolicy`, ``threads`` intra-op threads: one
-    keeps its latency flat when other processes share the cores) and the checkpoint's
-    config."""
+    (:class:`~fp_adapter.local_inference.LocalForcePolicy`, ``threads`` intra-op threads:
+    :data:`LOCAL_THREADS` keeps its latency flat when other processes share the cores) and the
+    checkpoint's config."""
     from fp_adapter.local_checkpoint import load_checkpoint
     from fp_adapter.local_inference import LocalForcePolicy
 
@@ -186,8 +203,12 @@ def wrap(req: WrapRequest, on_trial=None) -> dict:
         robot = SimRobot(env)
         feed.robot = robot
         c = cfg.scheduler
-        report = validate_policy(adapter, first_observation(robot), cand.source, req.deadline_s,
-                                 c.workspace, c.dt_exec)
+        obs0 = first_observation(robot)
+        report = validate_policy(adapter, obs0, cand.source, req.deadline_s, c.workspace,
+                                 c.dt_exec)
+        if local is not None:
+            report["local"] = validate_local(local, adapter, obs0, req.local, local_cfg, c,
+                                             cand.name)
         feed.robot = None
         if req.save_plugin is not None:
             out = save_plugin_package(Path(info.path), Path(req.save_plugin), module, cand)
@@ -199,9 +220,85 @@ def wrap(req: WrapRequest, on_trial=None) -> dict:
         env.close()
     res["plugin"] = cand.source
     res["validation"] = report
+    res["phi_source"] = phi_source(adapter, cand.name)
     if local_cfg is not None:
         res.update(local_summary(req.local, local_cfg))
+    seeds = range(req.seed, req.seed + req.trials)
+    res["seed_warning"] = overlap_warning(seeds, seed_sources(adapter, cand.name, req.local,
+                                                               local_cfg))
     return res
+
+
+def phi_source(adapter: Any, policy: str) -> str:
+    """Where the phi fed to the local policy really comes from: ``derived``
+    (:func:`~fp_adapter.global_policy.derive_phi`) or the global policy ``policy`` itself."""
+    return "derived" if adapter.phi_derived else policy
+
+
+def seed_sources(adapter: Any, policy: str, local_path: str | None,
+                 local_cfg: dict | None) -> dict[str, list[int] | None]:
+    """The trained components of a run and the layout seeds of their training demonstrations
+    (None: not recorded), for :func:`fp_adapter.seeds.overlap_warning`: the local checkpoint
+    (``training.demo_seeds`` in its config) and the global policy when it says it was trained
+    (its ``train_seeds`` attribute: a list, or None for a checkpoint that records none). A global
+    policy without the attribute is not assumed to be trained on these tasks' demos."""
+    out: dict[str, list[int] | None] = {}
+    if local_cfg is not None:
+        seeds = local_cfg.get("training", {}).get("demo_seeds")
+        out[f"local policy {local_path}"] = None if seeds is None else [int(x) for x in seeds]
+    target = getattr(adapter, "target", None)
+    if target is not None and hasattr(target, "train_seeds"):
+        seeds = target.train_seeds
+        out[f"global policy {policy}"] = None if seeds is None else [int(x) for x in seeds]
+    return out
+
+
+def validate_local(local: Any, adapter: Any, obs: Any, path: str | None, local_cfg: dict | None,
+                   config: Any, policy: str) -> dict:
+    """Run the local policy once on the validation observation ``obs`` with the phi the global
+    policy gave in its first chunk (``adapter.first_chunk``, after :func:`pair_phi`), and check
+    its output as the scheduler will (:func:`fp_adapter.scheduler.validate_local_action`, its
+    motion chunk inside the workspace of the scheduler ``config``). Raises
+    :class:`LocalPolicyMismatch` (one line: what the checkpoint needs, what the policy gave, what
+    to do); returns ``{"phi_dim", "inference_s"}``. The local policy is reset afterwards."""
+    import dataclasses
+    import time
+
+    import numpy as np
+
+    from fp_adapter.action_chunk import ChunkError, validate_chunk
+    from fp_adapter.scheduler import validate_local_action
+
+    chunk = adapter.first_chunk
+    phi = None if chunk is None or chunk.phi is None else np.asarray(chunk.phi).reshape(-1)
+    got = "no phi" if phi is None else (f"{phi.shape[0]} values of "
+                                        f"{'derived phi' if adapter.phi_derived else 'its own phi'}")
+    need = getattr(getattr(local, "cfg", None), "phi_dim", None)
+    trained_on = _phi_name((local_cfg or {}).get("phi", {})) or "unknown"
+    fix = ("train a local policy on this policy's phi (`fp-adapter train DEMOS --out CKPT "
+           "--global-policy FILE`) or on derived phi (`fp-adapter train DEMOS --out CKPT`, which "
+           "any global policy can supply)")
+    if need is not None and phi is not None and phi.shape[0] != need:
+        raise LocalPolicyMismatch(
+            f"local policy {path} needs phi of {need} values (trained on {trained_on} phi) but "
+            f"global policy {policy} gives {got}: {fix}")
+    local.reset()
+    t0 = time.perf_counter()
+    try:
+        act = local(dataclasses.replace(obs, phi=phi))
+        validate_local_action(act, np.asarray(config.max_wrench, float))
+        validate_chunk(act.motion, workspace=config.workspace)
+    except ChunkError as exc:
+        raise LocalPolicyMismatch(f"local policy {path} with global policy {policy} ({got}): "
+                                  f"invalid output on the first observation: {exc}") from exc
+    except Exception as exc:
+        raise LocalPolicyMismatch(
+            f"local policy {path} (trained on {trained_on} phi) fails with global policy {policy} "
+            f"({got}): {type(exc).__name__}: {' '.join(str(exc).split())}; {fix}") from exc
+    finally:
+        local.reset()
+    return {"phi_dim": None if phi is None else int(phi.shape[0]),
+            "inference_s": round(time.perf_counter() - t0, 4)}
 
 
 def pair_phi(adapter: Any, local_cfg: dict) -> None:
@@ -306,9 +403,9 @@ def save_plugin_package(src: Path, dest: Path, module, cand: Candidate) -> Path:
     ``fp_adapter_plugin_<stem>`` holding ``policy.py`` (a copy) and ``__init__.py``, and a
     README. Written into a temporary directory and moved into place, so an error leaves
     nothing half-written. Returns ``dest``."""
-    dest = dest.expanduser()
-    if dest.exists() and (not dest.is_dir() or any(dest.iterdir())):
-        raise ValueError(f"--save-plugin {dest}: exists and is not an empty directory")
+    from fp_adapter.output_paths import ensure_new_dir
+
+    dest = ensure_new_dir(dest, "--save-plugin")
     ident = _identifier(src.stem)
     package = f"fp_adapter_plugin_{ident}"
     dist = package.replace("_", "-")

@@ -10,7 +10,8 @@ pip=("$venv/bin/python" -m pip)
 "${pip[@]}" install --upgrade pip >/dev/null
 # CPU torch first: the project's range admits it, so nothing later pulls a CUDA build.
 "${pip[@]}" install "torch==2.13.0"
-"${pip[@]}" install -e ".[test]"
+# With the optional SAPIEN backend ([sapien]) so that CI runs its tests too.
+"${pip[@]}" install -e ".[test,sapien]"
 # sapien depends on opencv-python (GUI build); we use opencv-python-headless. Both write cv2/,
 # so remove the GUI distribution and rewrite the headless files it may have overwritten.
 headless=$("$venv/bin/python" -c "import importlib.metadata as m; print(m.version('opencv-python-headless'))")

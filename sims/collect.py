@@ -1,9 +1,13 @@
 """Demonstration collection: the scripted expert drives a task, an EpisodeWriter records it.
 
-One HDF5 file per episode (``episode_000000.h5``, ...), each written atomically, so an interrupted
-collection leaves every finished episode readable. Episodes are independent and run in a process
-pool (``workers``); episode ``k`` uses seed ``seed + k`` for the layout and ``seed + k + 10**6`` for
-the operator's variability, so a collection is reproducible whatever the worker count.
+One HDF5 file per episode (``episode_000000.h5``, ...), each written atomically and created
+exclusively, so an interrupted collection leaves every finished episode readable and two
+collections into one directory never overwrite each other. Each episode claims the lowest free
+index (:func:`fp_adapter.recording_safety.claim_episode`: gaps are filled, concurrent collects
+interleave) and the episode at index ``i`` uses layout seed ``seed + i`` and operator seed
+``seed + i + 10**6``: the seed follows the index, so resuming a collection never repeats a
+demonstration and a collection is reproducible whatever the worker count. Stale temp files and
+claims of crashed writers are removed first (``recording_safety.clean_stale``).
 """
 
 from __future__ import annotations
@@ -14,21 +18,24 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["collect_episode", "collect", "TAIL_S"]
+__all__ = ["collect_episode", "collect_claimed", "collect", "TAIL_S"]
 
 TAIL_S = 0.6  # s recorded after success: the expert lets go and retreats, as an operator does
 
 
 def collect_episode(task_name: str, backend: str, seed: int, path: str | Path,
-                    image_size: int = 128, operator_seed: int | None = None) -> dict:
-    """Run the expert once and write the episode to ``path``; returns a summary dict."""
+                    image_size: int = 128, operator_seed: int | None = None,
+                    renumber: bool = False) -> dict:
+    """Run the expert once and write the episode to ``path`` (``renumber``: to the next free
+    index should another writer take ``path`` meanwhile); returns a summary dict."""
     from fp_adapter import __version__
     from fp_adapter.demonstrations import EpisodeWriter
     from sims.env import TaskEnv, default_cameras
     from sims.experts import make_expert
-    from sims.tasks import make_task
+    from sims.tasks import make_task, resolve_task_name
 
     t0 = time.perf_counter()
+    task_name = resolve_task_name(task_name)
     task = make_task(task_name)
     env = TaskEnv(task, backend, cameras=default_cameras(image_size, image_size))
     expert = make_expert(task_name)
@@ -39,7 +46,7 @@ def collect_episode(task_name: str, backend: str, seed: int, path: str | Path,
             "stage_names": list(task.stages), "half_credit": list(task.half_credit),
             "expert": type(expert).__name__, "fp_adapter_version": __version__}
     params = task.draw(np.random.default_rng(seed))  # what env.reset(seed) would draw
-    writer = EpisodeWriter(path, {**meta, "parameters": params})
+    writer = EpisodeWriter(path, {**meta, "parameters": params}, renumber=renumber)
     try:
         obs, info = env.reset(seed=seed, params=params, recorder=writer)
         expert.reset(env, np.random.default_rng(seed + 10**6 if operator_seed is None
@@ -67,30 +74,54 @@ def collect_episode(task_name: str, backend: str, seed: int, path: str | Path,
             "wall_s": round(time.perf_counter() - t0, 3), "faults": len(env.faults), **metrics}
 
 
+def collect_claimed(task_name: str, backend: str, out: str | Path, seed_base: int,
+                    image_size: int = 128) -> dict:
+    """Claim the next free index of ``out`` with its seed ``seed_base + index``, record that
+    episode, release the claim; the episode's summary (with ``index``). A seed outside the
+    demonstration range (:data:`fp_adapter.seeds.DEMO_SEEDS`) is refused: held-out layouts are
+    never recorded as demonstrations."""
+    from fp_adapter.demonstrations import episode_index
+    from fp_adapter.recording_safety import claimed
+    from fp_adapter.seeds import DEMO_SEEDS, seed_role
+
+    with claimed(out, task_name, seed_base) as claim:
+        if seed_role(claim.seed) != "demo":
+            raise ValueError(f"{claim.path}: its layout seed {claim.seed} (= seed {seed_base} + "
+                             f"index {claim.index}) is a {seed_role(claim.seed)} seed; "
+                             f"demonstrations use seeds below {DEMO_SEEDS.stop} "
+                             "(fp_adapter.seeds)")
+        res = collect_episode(task_name, backend, claim.seed, claim.path, image_size,
+                              renumber=True)
+    return {**res, "index": episode_index(res["path"])}
+
+
 def _job(args: tuple) -> dict:
-    return collect_episode(*args)
+    return collect_claimed(*args)
 
 
 def collect(task_name: str, backend: str, episodes: int, out: str | Path, seed: int = 0,
             workers: int = 1, image_size: int = 128, progress: bool = True) -> list[dict]:
-    """Collect ``episodes`` episodes into directory ``out`` (created); returns their summaries.
+    """Collect ``episodes`` episodes into directory ``out`` (created); returns their summaries
+    (``path``, ``index``, ``seed``, ``success``, ...), one per episode.
 
-    Existing episode files are never overwritten: numbering continues after the last one.
+    Existing episode files are never overwritten and no seed is recorded twice for a task
+    (module docstring); the episode at index ``i`` has layout seed ``seed + i``. ``task_name``
+    may be an alias (``flip``); episodes record the canonical name.
     """
     from tqdm import tqdm
 
-    from fp_adapter.demonstrations import episode_filename, list_episodes
-    from sims.tasks import TASKS
+    from fp_adapter.recording_safety import clean_stale
+    from sims.tasks import resolve_task_name
 
-    if task_name not in TASKS:
-        raise ValueError(f"unknown task {task_name!r}; tasks are {sorted(TASKS)}")
+    task_name = resolve_task_name(task_name)
     if backend not in ("pybullet", "sapien"):
         raise ValueError(f"unknown backend {backend!r}: expected 'pybullet' or 'sapien'")
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    start = len(list_episodes(out))
-    jobs = [(task_name, backend, seed + k, out / episode_filename(start + k), image_size)
-            for k in range(episodes)]
+    clean_stale(out)
+    jobs = [(task_name, backend, out, seed, image_size)] * episodes
     results: list[dict] = []
     bar = tqdm(total=episodes, desc=f"collect {task_name}/{backend}", unit="ep",
                disable=not progress)

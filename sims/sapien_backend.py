@@ -164,11 +164,24 @@ def sapien_render_available() -> bool:
     return _render_probe
 
 
+# SAPIEN is the optional extra [sapien]: it requires opencv-python (the GUI build), which
+# overwrites the headless cv2 this project uses, so a plain install leaves it out (README).
+SAPIEN_INSTALL_HINT = ("the sapien backend needs SAPIEN, an optional extra: `bash "
+                       "scripts/install.sh` installs it (and keeps cv2 headless); by hand: pip "
+                       "install 'fp-adapter[sapien]', then the cv2 repair of the README's "
+                       "\"Other ways to install\"")
+
+
 def _import_sapien():
-    with warnings.catch_warnings():  # "Failed to find system libvulkan" on CPU-only machines
-        warnings.simplefilter("ignore")
-        import sapien
-        import sapien.physx  # noqa: F401
+    try:
+        with warnings.catch_warnings():  # "Failed to find system libvulkan" on CPU-only machines
+            warnings.simplefilter("ignore")
+            import sapien
+            import sapien.physx  # noqa: F401
+    except ModuleNotFoundError as exc:
+        if exc.name is None or exc.name.split(".")[0] != "sapien":
+            raise
+        raise RuntimeError(f"sapien: not installed; {SAPIEN_INSTALL_HINT}") from None
     return sapien
 
 

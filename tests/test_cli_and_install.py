@@ -4,10 +4,18 @@ from __future__ import annotations
 
 import importlib.metadata as md
 import json
+import os
+import re
+import sys
+import tempfile
+from pathlib import Path
 
+import pytest
 from click.testing import CliRunner
 
 from fp_adapter.cli import cli, main
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_help_explains_every_command():
@@ -47,8 +55,225 @@ def test_cv2_is_the_headless_build_and_sapien_still_imports():
     info = cv2.getBuildInformation()
     gui = [ln for ln in info.splitlines() if ln.strip().startswith("GUI:")]
     assert gui and "NONE" in gui[0].upper()
-    import sapien.sensor.depth_processor  # noqa: F401 - sapien's own cv2 user
+    if _installed("sapien"):  # the optional [sapien] extra (scripts/install.sh installs it)
+        import sapien.sensor.depth_processor  # noqa: F401 - sapien's own cv2 user
 
     from fp_adapter.doctor import cv2_status
 
     assert cv2_status()["ok"]
+
+
+def _installed(dist: str) -> bool:
+    try:
+        md.version(dist)
+        return True
+    except md.PackageNotFoundError:
+        return False
+
+
+# -- installs that the docs mention -------------------------------------------------------------
+def _pyproject() -> dict:
+    import tomllib
+
+    return tomllib.loads((ROOT / "pyproject.toml").read_text())
+
+
+def _names(reqs: list[str]) -> set[str]:
+    return {re.split(r"[<>=!~;\[ ]", r, maxsplit=1)[0].lower() for r in reqs}
+
+
+def test_a_plain_install_never_pulls_the_gui_opencv():
+    """sapien requires opencv-python, whose cv2 overwrites the headless one: it is the [sapien]
+    extra, so `pip install -e .` and plug-in packages (which depend on plain fp-adapter) stay
+    headless; scripts/install.sh (make, CI) installs the extra and repairs cv2."""
+    proj = _pyproject()["project"]
+    base = _names(proj["dependencies"])
+    assert "sapien" not in base and "opencv-python" not in base
+    assert "opencv-python-headless" in base
+    assert _names(proj["optional-dependencies"]["sapien"]) == {"sapien"}
+    assert '".[test,sapien]"' in (ROOT / "scripts" / "install.sh").read_text()
+    torch_req = next(r for r in proj["dependencies"] if r.startswith("torch"))
+    from packaging.specifiers import SpecifierSet
+
+    assert "2.13.0" in SpecifierSet(torch_req[len("torch"):])  # the CPU build install.sh uses
+
+
+def test_a_generated_plugin_package_depends_on_plain_fp_adapter(tmp_path, capsys, monkeypatch):
+    import tomllib
+
+    monkeypatch.setenv("FP_ADAPTER_DISABLE_PLUGIN_AUTOLOAD", "1")  # an installed copy may clash
+    rc = main(["wrap", str(ROOT / "plugins" / "scripted_global.py"), "--save-plugin",
+               str(tmp_path / "pkg"), "--json"])
+    assert rc == 0, capsys.readouterr().err
+    proj = tomllib.loads((tmp_path / "pkg" / "pyproject.toml").read_text())["project"]
+    assert proj["dependencies"] == ["fp-adapter"]  # no extras: sapien stays out
+
+
+def test_missing_sapien_says_how_to_install_it(monkeypatch):
+    from sims import sapien_backend
+
+    monkeypatch.setitem(sys.modules, "sapien", None)  # import sapien -> ModuleNotFoundError
+    with pytest.raises(RuntimeError, match=r"sapien: not installed; .*scripts/install\.sh.*"
+                                           r"fp-adapter\[sapien\]"):
+        sapien_backend._import_sapien()
+
+
+def test_doctor_is_green_without_sapien(monkeypatch):
+    from fp_adapter import doctor
+
+    real = doctor._version
+    monkeypatch.setattr(doctor, "_version", lambda d: None if d == "sapien" else real(d))
+    rep = doctor.report()
+    assert rep["sapien_render"] == {"available": False, "installed": False,
+                                    "reason": "sapien not installed (optional: bash "
+                                              "scripts/install.sh)"}
+    assert rep["cv2"]["ok"]
+
+
+# -- the error contract -------------------------------------------------------------------------
+def test_debug_prints_the_traceback_and_still_exits_2(capsys):
+    assert main(["--debug", "label", str(ROOT / "docs")]) == 2
+    err = capsys.readouterr().err
+    assert "Traceback (most recent call last)" in err
+    assert err.strip().splitlines()[-1].startswith("fp-adapter: error: ")
+    assert main(["--debug", "bench", "controller", "--backend", "mujoco"]) == 2
+
+
+def test_json_errors_print_one_error_object_on_stdout(capsys):
+    assert main(["bench", "controller", "--backend", "mujoco", "--json"]) == 2
+    out = capsys.readouterr().out
+    assert json.loads(out) == {"error": "Invalid value for '--backend': 'mujoco' is not one of "
+                                        "'pybullet', 'sapien'.", "type": "BadParameter"}
+    assert main(["label", str(ROOT / "docs"), "--json"]) == 2
+    cap = capsys.readouterr()
+    err = json.loads(cap.out)
+    assert err["type"] == "ValueError" and "no episode files" in err["error"]
+    assert len(cap.err.strip().splitlines()) == 1
+    assert main(["inspect", str(ROOT / "docs")]) == 0  # no --json: no error object
+    assert not capsys.readouterr().out.lstrip().startswith('{"error"')
+
+
+def test_os_errors_exit_2_with_one_line_naming_the_path(tmp_path, monkeypatch, capsys):
+    import fp_adapter.demonstrations as dm
+
+    def denied(directory):
+        raise PermissionError(13, "Permission denied", str(tmp_path / "episode_000000.h5"))
+
+    monkeypatch.setattr(dm, "inspect_dir", denied)
+    assert main(["inspect", str(tmp_path), "--json"]) == 2
+    cap = capsys.readouterr()
+    assert cap.err.strip() == f"fp-adapter: error: {tmp_path}/episode_000000.h5: Permission denied"
+    assert json.loads(cap.out) == {"error": f"{tmp_path}/episode_000000.h5: Permission denied",
+                                   "type": "PermissionError"}
+    from fp_adapter.cli import error_message
+
+    assert error_message(OSError(28, "No space left on device", "/d/f")) == \
+        "/d/f: No space left on device"
+    assert error_message(OSError(30, "Read-only file system", "/a", None, "/b")) == \
+        "/a -> /b: Read-only file system"
+
+
+def test_atomic_write_names_the_path_of_an_os_error(tmp_path, monkeypatch):
+    import os as _os
+
+    from fp_adapter.local_checkpoint import atomic_write
+
+    def full(fd):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(_os, "fsync", full)
+    with pytest.raises(OSError, match="No space left") as info:
+        atomic_write(tmp_path / "f.json", b"{}")
+    assert info.value.filename == str(tmp_path / "f.json")
+    assert list(tmp_path.iterdir()) == []  # the temp file is gone too
+
+
+def test_internal_errors_are_not_user_errors(monkeypatch, capsys):
+    import fp_adapter.demonstrations as dm
+
+    def bug(directory):
+        raise TypeError("a bug")
+
+    monkeypatch.setattr(dm, "inspect_dir", bug)
+    with pytest.raises(TypeError, match="a bug"):  # the console script exits 1 with a traceback
+        main(["inspect", str(ROOT), "--json"])
+    assert json.loads(capsys.readouterr().out) == {"error": "a bug", "type": "TypeError"}
+
+
+# -- unwritable outputs fail first --------------------------------------------------------------
+def _unwritable(tmp_path: Path) -> Path:
+    """An existing directory in which no file can be created (chmod for a normal user; as root,
+    which ignores permissions, /sys)."""
+    d = tmp_path / "ro"
+    d.mkdir()
+    d.chmod(0o555)
+    if not os.access(d, os.W_OK):
+        return d
+    d.chmod(0o755)
+    sysfs = Path("/sys")
+    try:
+        fd, probe = tempfile.mkstemp(dir=sysfs)
+    except OSError:
+        return sysfs
+    os.close(fd)
+    os.unlink(probe)
+    pytest.skip("no unwritable directory on this machine")
+
+
+@pytest.mark.parametrize(("args", "target"), [
+    (["collect", "--task", "flip", "--episodes", "1", "--out", "{ro}/demos"], "sims.collect:collect"),
+    (["train", "{tmp}", "--out", "{ro}/ck"], "fp_adapter.training:train"),
+    (["train-global", "{tmp}", "--out", "{ro}/ck"], "fp_adapter.vision_policy:train_vision_policy"),
+    (["eval", "--task", "flip", "--policy", "scripted-privileged", "--out", "{ro}/res"],
+     "fp_adapter.evaluation:run_eval"),
+    (["label", "{ro}"], "fp_adapter.labelling:label_dir"),
+    (["plot", "{tmp}", "--episode", "0", "--out", "{ro}/e.png"],
+     "fp_adapter.demonstrations:list_episodes"),
+    (["plot-frames", "{tmp}", "--episode", "0", "--out", "{ro}/f.png"],
+     "fp_adapter.demonstrations:list_episodes"),
+    (["report", "{tmp}", "--out", "{ro}/report.md"], "fp_adapter.report:write_report"),
+    (["wrap", str(ROOT / "plugins" / "scripted_global.py"), "--save-plugin", "{ro}/pkg"],
+     "fp_adapter.wrap:wrap"),
+])
+def test_an_unwritable_output_fails_first_with_one_line(args, target, tmp_path, monkeypatch,
+                                                        capsys):
+    import importlib
+
+    ro = _unwritable(tmp_path)
+    (tmp_path / "in").mkdir()
+    module, attr = target.split(":")
+
+    def expensive(*a, **k):
+        raise AssertionError(f"{target} ran before the output was checked")
+
+    monkeypatch.setattr(importlib.import_module(module), attr, expensive)
+    argv = [a.format(ro=ro, tmp=tmp_path / "in") for a in args]
+    assert main(argv + ["--json"] if args[0] not in ("plot", "plot-frames", "report")
+                else argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("fp-adapter: error: ") and str(ro) in err[0]
+    assert "not writable" in err[0]
+
+
+def test_writable_outputs_are_created_and_left_clean(tmp_path):
+    from fp_adapter.output_paths import (
+        OutputNotWritable,
+        ensure_new_dir,
+        ensure_writable_dir,
+        ensure_writable_file,
+    )
+
+    d = ensure_writable_dir(tmp_path / "a" / "b")
+    assert d.is_dir() and list(d.iterdir()) == []  # the probe file is gone
+    assert ensure_writable_file(tmp_path / "c" / "r.md") == tmp_path / "c" / "r.md"
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(OutputNotWritable, match=r"--out .*file: exists and is not a directory"):
+        ensure_writable_dir(tmp_path / "file")
+    with pytest.raises(OutputNotWritable, match=r"--out .*/file/sub: not writable"):
+        ensure_writable_dir(tmp_path / "file" / "sub")
+    with pytest.raises(OutputNotWritable, match=r"is a directory, expected a file"):
+        ensure_writable_file(tmp_path / "a")
+    (tmp_path / "c" / "r.md").write_text("# report")
+    with pytest.raises(OutputNotWritable, match=r"--save-plugin .*c: exists and is not an empty"):
+        ensure_new_dir(tmp_path / "c", "--save-plugin")
+    assert ensure_new_dir(tmp_path / "a" / "b", "--save-plugin") == tmp_path / "a" / "b"

@@ -9,7 +9,6 @@ import pickle
 import subprocess
 import sys
 import textwrap
-import time
 from pathlib import Path
 
 import cv2
@@ -188,18 +187,20 @@ def test_state_buffer_grows_without_losing_rows(tmp_path):
 
 
 def test_add_state_is_cheap(tmp_path):
-    """A per-sample h5py call or per-row validation would cost tens of µs; the buffer ~2 µs."""
-    w = dm.EpisodeWriter(tmp_path / "episode_000000.h5", _meta())
+    """What keeps add_state at ~2 µs (see ``fp-adapter`` benchmarks for the figure; tests assert
+    no wall-clock time): no file I/O while recording, no per-row validation, and rows copied into
+    a preallocated buffer that is not reallocated below its capacity."""
+    w = dm.EpisodeWriter(tmp_path / "episode_000000.h5", _meta(), capacity=4096)
+    buf = w._state
     pose, twist = _motion(0.0)
     z6, z7 = np.zeros(6), np.zeros(7)
-    best = math.inf
-    for block in range(3):
-        t0 = time.perf_counter()
-        for k in range(3000):
-            w.add_state((block * 3000 + k) * 1e-3, pose, twist, z6, z7, z7, 0.0)
-        best = min(best, (time.perf_counter() - t0) / 3000)
-    w.abort()
-    assert best < 15e-6, f"add_state costs {best * 1e6:.1f} µs"
+    for k in range(3000):
+        w.add_state(k * 1e-3, pose, twist, z6, z7, z7, 0.0)
+    w.add_state(3.0, pose, twist, np.full(6, np.nan), z7, z7, 0.0)  # checked at finish only
+    assert w._state is buf and w.n_states == 3001
+    assert list(tmp_path.iterdir()) == []  # nothing touched the disk
+    with pytest.raises(dm.DemoFormatError, match="row 3000"):
+        w.finish(True, {})
 
 
 # ---------------------------------------------------------------------------------------------

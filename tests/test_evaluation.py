@@ -124,7 +124,8 @@ def test_contact_gate_is_recorded_and_named(tiny_ckpt, tmp_path, capsys):
 
 def test_wrap_runs_the_local_policy(tiny_ckpt, capsys):
     code = main(["wrap", "plugins/scripted_global.py", "--task", "flip", "--local",
-                 str(tiny_ckpt), "--max-seconds", "0.6", "--latency", "0.05", "--json"])
+                 str(tiny_ckpt), "--max-seconds", "0.6", "--latency", "0.05", "--local-latency",
+                 "0.005", "--json"])
     out = capsys.readouterr()
     assert code == 0, out.err
     res = json.loads(out.out)
@@ -184,3 +185,48 @@ def test_ray_executor_gives_the_local_results(tmp_path, capsys):
     assert a["executor"] == "ray" and [t["seed"] for t in a["per_trial"]] == [20000, 20001]
     for x, y in zip(a["per_trial"], b["per_trial"], strict=True):
         assert x["max_contact_force_n"] == y["max_contact_force_n"]
+
+
+def test_results_are_named_from_the_file_stem_and_never_overwritten(tmp_path):
+    """Two different plug-in files that both call their object `policy` get different result
+    names; a second result of the same name is written beside the first, not over it."""
+    from fp_adapter.evaluation import REFERENCE_POLICIES, policy_label, write_results
+
+    assert policy_label("/a/pusher_v1.py") == "pusher_v1"
+    assert policy_label("/b/pusher_v2.py") == "pusher_v2"
+    assert policy_label("/b/two.py", "down") == "two-down"
+    assert policy_label(str(REFERENCE_POLICIES["vision-global"])) == "vision-global"
+    assert policy_label("vision-global") == "vision-global"
+
+    def res(label: str, phi: str) -> dict:
+        return {"task": "push-and-flip", "backend": "pybullet", "method": "force-policy",
+                "variant": "default", "policy": "policy", "policy_label": label,
+                "phi_source": phi, "local_phi": "vision-global", "local_labels": "adaptive",
+                "per_trial": [{"seed": 20000, "success": False}]}
+
+    a = write_results(res("pusher_v1", "derived"), tmp_path, command="x", plot=False)
+    b = write_results(res("pusher_v2", "pusher_v2"), tmp_path, command="x", plot=False)
+    assert Path(a["result"]).name == "push-and-flip__pybullet__force-policy__pusher-v1.json"
+    assert Path(b["result"]).name == ("push-and-flip__pybullet__force-policy__pusher-v2__"
+                                      "phi-pusher-v2.json"), "the phi it was really fed"
+    c = write_results(res("pusher_v1", "derived"), tmp_path, command="y", plot=False)
+    assert Path(c["result"]).name.endswith("__pusher-v1__run2.json")
+    assert c["renamed_from"] == a["result"]
+    assert json.loads(Path(a["result"]).read_text())["command"] == "x", "first one kept"
+    d = write_results(res("pusher_v1", "derived"), tmp_path, command="z", plot=False,
+                      overwrite=True)
+    assert d["result"] == a["result"] and "renamed_from" not in d
+    assert json.loads(Path(a["result"]).read_text())["command"] == "z"
+
+
+def test_eval_json_carries_the_in_rollout_local_latency_and_error_counts(tiny_ckpt, tmp_path,
+                                                                         capsys):
+    code, res = _eval(["--task", "flip", "--policy", "scripted-privileged", "--local",
+                       str(tiny_ckpt), "--trials", "1", "--latency", "0.05", "--local-latency",
+                       "0.005", "--max-seconds", "0.6", "--out", str(tmp_path), "--json"], capsys)
+    assert code == 0, res
+    lat = res["local_latency_ms"]  # the wall time measured, whatever the simulated clock used
+    assert lat["calls"] >= 25 and 0 < lat["p50"] <= lat["p95"]
+    assert res["local_inference_errors"] == 0 and res["global_inference_failures"] == 0
+    assert res["local_fallback_trials"] == 0 and res["seed_warning"] is None
+    assert res["phi_source"] == "derived" and res["validation"]["local"]["phi_dim"] == 96

@@ -325,3 +325,24 @@ def test_a_broken_episode_or_plugin_writes_nothing_and_names_the_file(demos, tmp
     with pytest.raises(ValueError, match=r"episode_000000\.h5: fp_classify_power_source returned"):
         label_dir(tmp_path, "adaptive", pm=fresh_pm(Bad()))
     assert (tmp_path / "episode_000000.h5").read_bytes() == before
+
+
+def test_relabelling_replaces_broken_labels(demos, tmp_path):
+    """Old labels with a missing mask are reported as the mask, and `label` replaces them."""
+    import shutil
+
+    import h5py
+
+    from fp_adapter.demonstrations import DemoFormatError
+
+    path = tmp_path / "episode_000000.h5"
+    shutil.copy(sorted(demos.glob("episode_*.h5"))[0], path)
+    label_dir(tmp_path, "wrench")
+    with h5py.File(path, "r+") as f:
+        del f["labels/wrench/mask"]
+    with pytest.raises(DemoFormatError, match="labels/wrench/mask: missing"):
+        load_episode(path)
+    summary = label_dir(tmp_path, "wrench")
+    assert summary["episodes"] == 1
+    lab = load_episode(path).labels["wrench"]
+    assert lab.arrays["mask"].shape == (len(lab.t), 6)

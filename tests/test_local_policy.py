@@ -22,6 +22,7 @@ from fp_adapter.local_checkpoint import (
     WEIGHTS_FILE,
     CheckpointError,
     load_checkpoint,
+    rehash_checkpoint,
     save_checkpoint,
     tensors_to_bytes,
 )
@@ -354,6 +355,7 @@ def _rehash(d: Path, data: bytes) -> None:
     cfg = json.loads((d / CONFIG_FILE).read_text())
     cfg["weights_sha256"] = hashlib.sha256(data).hexdigest()
     (d / CONFIG_FILE).write_text(json.dumps(cfg))
+    rehash_checkpoint(d)  # a consistent checkpoint (config hash included) with these weights
 
 
 def test_checkpoint_of_the_wrong_shape_names_the_tensor(dataset, tmp_path):
@@ -362,6 +364,7 @@ def test_checkpoint_of_the_wrong_shape_names_the_tensor(dataset, tmp_path):
     cfg = json.loads((d / CONFIG_FILE).read_text())
     cfg["model"]["widths"] = [8, 8, 8, 8]  # config and weights disagree
     (d / CONFIG_FILE).write_text(json.dumps(cfg))
+    rehash_checkpoint(d)  # past the config hash, to the shape check
     with pytest.raises(CheckpointError, match=r"model\.safetensors: vision\.\S+: shape"):
         load_checkpoint(d)
     _save(dataset, d)

@@ -301,6 +301,28 @@ def test_notes_flag_repeated_seeds_and_inconsistent_summaries():
     assert "R2: summary disagrees with its trials (flip stored 0.9 vs per_trial 0.5000)" in notes
 
 
+def test_new_result_keys_name_rows_and_flag_dishonest_runs():
+    """A user's plug-in file is named by its stem (policy_label) and grouped by the phi it was
+    really fed; trials scored as failures of the method, local errors, stopped trials and seed
+    overlaps are noted."""
+    a = _result([0.0, 0.0], policy="policy", seed0=20000)
+    a.update(policy_label="my_pusher", phi_source="derived", local_inference_errors=280,
+             policy_stops=1, seed_warning="evaluation seeds overlap training layouts: 3")
+    a["per_trial"][0]["local_fallback"] = "the local policy produced no valid output"
+    b = _result([1.0], policy="policy", seed0=20000)
+    b.update(policy_label="other_file", phi_source="derived")
+    groups = group_results([a, b])
+    assert [g.policy for g in groups] == ["my_pusher", "other_file"]
+    assert [g.phi for g in groups] == ["derived", "derived"]
+    notes = _section(build_report([a, b]), "Notes")
+    assert ("R1: 1 trial(s) whose local policy never produced a valid output, scored as failures "
+            "of force-policy.") in notes
+    assert "R1: 280 local inference error(s)." in notes
+    assert "R1: 1 trial(s) stopped by a failing policy." in notes
+    assert "R1: evaluation seeds overlap training layouts: 3." in notes
+    assert "R2:" not in notes
+
+
 def test_runs_of_one_task_must_share_stage_names():
     a, b = _result([1.0]), _result([1.0], method="global")
     b["stage_names"] = ["flip", "push"]

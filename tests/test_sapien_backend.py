@@ -21,6 +21,8 @@ from sims.scenes import make_backend
 
 with warnings.catch_warnings():  # "Failed to find system libvulkan" on CPU-only machines
     warnings.simplefilter("ignore")
+    pytest.importorskip("sapien", reason="SAPIEN is the optional [sapien] extra "
+                                         "(scripts/install.sh installs it)")
     import sapien.physx as px
 
 from sims.sapien_backend import SapienBackend, sapien_render_available  # noqa: E402

@@ -148,19 +148,22 @@ class FaultyPolicy:
 def test_every_fault_is_counted_logged_and_kept_from_the_controller():
     kinds = ["raise", "nan", "shape", "quat", "time", "workspace", "future", "not_a_chunk",
              "late"]
-    faults = {i + 1: k for i, k in enumerate(kinds)}
+    # every other call is good, so that no failing streak triggers the back-off / stop
+    faults = {2 * i + 1: k for i, k in enumerate(kinds)}
     pol = FaultyPolicy(faults)
     sched = Scheduler(pol, config=SchedulerConfig(dtw_time=1e-3, retry_s=0.05))
     lat = lambda i: 1.2 if faults.get(i) == "late" else 0.1  # noqa: E731 - deadline is 1.0 s
     runner = SimulatedRunner(sched, global_latency=lat)
     runner.reset()
-    outs = drive(sched, runner, Kinematic(start_pose()), 5.0)
+    outs = drive(sched, runner, Kinematic(start_pose()), 8.0)
+    assert pol.calls > 2 * len(kinds), "every fault was injected"
     st = sched.stats
     assert st["inference_errors"] == 1
     assert st["nonfinite"] == 1
     assert st["malformed"] == 5  # shape, quaternion, time order, future t_obs, not a chunk
     assert st["workspace"] == 1
     assert st["deadline_misses"] == 1
+    assert st["global_failed"] == 8 and st["global_late"] == 1 and sched.stop_reason is None
     kinds_logged = {e[1] for e in sched.events}
     assert {"inference_error", "nonfinite_output", "malformed_output", "workspace_output",
             "deadline_miss"} <= kinds_logged
@@ -177,7 +180,8 @@ def test_last_valid_plan_is_executed_then_the_pose_held():
     runner = SimulatedRunner(sched, global_latency=lambda i: 0.05)
     runner.reset()
     outs = drive(sched, runner, Kinematic(start_pose()), 3.0)
-    assert sched.stats["global_applied"] == 1 and sched.stats["inference_errors"] > 5
+    # 0.55 s, then backed off 0.1, 0.2, 0.4, 0.8 s: five errors in 3 s, not one per retry_s
+    assert sched.stats["global_applied"] == 1 and sched.stats["inference_errors"] == 5
     assert sched.stats["hold_steps"] > 50
     # The first chunk (1 s long, observed at t = 0) was played to its end, then held there.
     first = pol.inner.path.poses(0.1 * np.arange(10))[-1]
@@ -202,37 +206,46 @@ def test_sequential_baseline_holds_still_while_the_policy_runs():
 
 
 def test_real_threads_never_block_the_control_loop():
-    class Slow:
+    """Behaviour, not the clock: the first global inference blocks until the control loop has
+    completed 300 more ticks; a tick that waited for inference would deadlock (the policy would
+    return only at its 10 s safety timeout, and ``released_by_loop`` would stay False)."""
+    import threading
+
+    class Gated:
         def __init__(self):
             self.inner = InconsistentChunkPolicy(seed=0)
+            self.entered, self.gate = threading.Event(), threading.Event()
+            self.released_by_loop = False
 
         def reset(self):
             self.inner.reset()
 
         def __call__(self, obs):
-            time.sleep(0.04)  # inference latency (releases the GIL, like a GPU call)
+            if not self.entered.is_set():
+                self.entered.set()
+                self.released_by_loop = self.gate.wait(10.0)
             return self.inner(obs)
 
-    sched = Scheduler(Slow(), config=SchedulerConfig())
+    policy = Gated()
+    sched = Scheduler(policy, config=SchedulerConfig())
     robot = Kinematic(start_pose())
-    wall, cpu, outs = [], [], []
-    t0 = time.perf_counter()
+    outs, k, ticks_while_blocked = [], 0, 0
     with ThreadedRunner(sched):
-        while (t := time.perf_counter() - t0) < 1.5:
-            a, ca = time.perf_counter(), time.thread_time()
+        while k < 5000 and sched.stats["global_applied"] < 3:
+            t = k * 1e-3  # the scheduler's clock: one tick per ms of episode time
             out = sched.tick(t, robot.pose, robot.twist, robot.wrench)
-            wall.append(time.perf_counter() - a)
-            cpu.append(time.thread_time() - ca)
             robot.apply(out.command)
             outs.append(out)
-            time.sleep(max(0.0, 1e-3 - (time.perf_counter() - a)))
+            k += 1
+            if policy.entered.is_set() and not policy.gate.is_set():
+                ticks_while_blocked += 1
+                if ticks_while_blocked >= 300:
+                    policy.gate.set()
+            time.sleep(2e-4)  # let the inference worker run (its pacing, not an assertion)
     st = sched.stats
+    assert policy.released_by_loop and ticks_while_blocked == 300
     assert st["global_applied"] >= 3 and st["inference_errors"] == 0
     assert st["deadline_misses"] == 0 and st["malformed"] == 0
-    # A tick that waited for inference would take the policy's 40 ms; preemption by other
-    # processes on a shared 2-core machine costs a few ms of wall time, never that.
-    assert max(wall) < 0.03
-    assert np.percentile(cpu, 99) < 3e-3
     assert jumps_mm(outs).max() < 1.0
 
 
@@ -340,7 +353,9 @@ def test_bad_local_outputs_are_rejected():
                                    a.motion)
             return a
     robot = Kinematic(np.r_[0.5, 0.0, 0.30, DOWN_Q])
-    sched = Scheduler(Descend(), BadLocal(), config=SchedulerConfig(dtw_time=1e-3))
+    # a flat 20 ms retry (no back-off growth): every output class keeps being exercised
+    sched = Scheduler(Descend(), BadLocal(), config=SchedulerConfig(dtw_time=1e-3, retry_s=0.02,
+                                                                    retry_max_s=0.02))
     runner = SimulatedRunner(sched, global_latency=lambda i: 0.1, local_latency=lambda i: 0.005)
     runner.reset()
     drive(sched, runner, robot, 2.0)

@@ -31,6 +31,25 @@ def run_expert(task_name: str, backend: str, seed: int, render: bool = False):
     return info, metrics, faults, np.array(forces)
 
 
+# -- task names -----------------------------------------------------------------------------------
+def test_one_resolver_for_task_names():
+    from fp_adapter.rollout import resolve_task
+    from sims.tasks import TASK_ALIASES, resolve_task_name
+
+    assert resolve_task_name("flip") == "push-and-flip" == resolve_task_name("push-and-flip")
+    assert type(make_task("flip")) is TASKS["push-and-flip"]
+    assert all(c in TASKS for c in TASK_ALIASES.values())
+    with pytest.raises(ValueError, match=r"unknown task 'flop'; tasks are plug, push-and-flip, "
+                                         r"scrape-easy, scrape-hard; aliases flip \(= push-and-flip\)"):
+        make_task("flop")
+    # the plug-in registry's tasks go through the same resolver
+    assert resolve_task("flip") == "push-and-flip"
+    assert resolve_task_name("flip", {"push-and-flip", "my-task"}) == "push-and-flip"
+    assert resolve_task_name("my-task", {"push-and-flip", "my-task"}) == "my-task"
+    with pytest.raises(ValueError, match="tasks are plug$"):
+        resolve_task_name("flip", {"plug"})  # an alias of a task that is not there
+
+
 # -- stage bookkeeping --------------------------------------------------------------------------
 def test_stage_tracker_is_accumulated_with_half_credit():
     tr = StageTracker(("contact", "match", "plug_in"), half_credit=("plug_in",))
@@ -189,9 +208,14 @@ def test_collect_writes_valid_multirate_episodes(tmp_path):
     names = [n for _, n in ep.stage_events]
     assert "push" in names and "flip" in names and "phase:flip" in names
     assert ep.gt_frames is not None and ep.gt_frames.valid.any()
-    # Numbering continues: nothing is overwritten.
-    collect("push-and-flip", "pybullet", 1, tmp_path, seed=9, image_size=32, progress=False)
-    assert len(list_episodes(tmp_path)) == 3
+    assert [load_episode(p).seed for p in files] == [5, 6]  # seed + index
+    # Resumed with the alias: numbering continues, nothing is overwritten, the seed follows the
+    # index (9 + 2), and the canonical task name is recorded.
+    res = collect("flip", "pybullet", 1, tmp_path, seed=9, image_size=32, progress=False)
+    assert [(r["index"], r["seed"]) for r in res] == [(2, 11)]
+    files = list_episodes(tmp_path)
+    assert len(files) == 3 and load_episode(files[2]).task == "push-and-flip"
+    assert load_episode(files[2]).images("wrist").has_checksums
 
 
 # -- the figures (slow) ---------------------------------------------------------------------

@@ -12,6 +12,7 @@ import pytest
 
 from fp_adapter.cli import main
 from fp_adapter.demonstrations import EpisodeWriter, episode_filename, list_episodes
+from fp_adapter.local_checkpoint import rehash_checkpoint
 from fp_adapter.vision_policy import (
     CheckpointError,
     TrainSettings,
@@ -127,14 +128,48 @@ def test_checkpoint_validation_names_file_and_field(checkpoint, tmp_path):
     c = json.loads((bad / "config.json").read_text())
     c["config"]["feature_dim"] = 64
     (bad / "config.json").write_text(json.dumps(c))
+    with pytest.raises(CheckpointError, match=r"arch/config.json: checkpoint_sha256: does not "
+                                              r"match"):
+        load_checkpoint(bad)  # an edited config no longer matches its hash
+    rehash_checkpoint(bad)
     with pytest.raises(CheckpointError, match=r"model.pt: state_dict.trunk.2.weight: shape"):
-        load_checkpoint(bad)
+        load_checkpoint(bad)  # a consistently hashed config that disagrees with the weights
     with pytest.raises(CheckpointError, match=r"empty/config.json: file: missing"):
         load_checkpoint(tmp_path / "empty")
     (tmp_path / "junk").mkdir()
     (tmp_path / "junk" / "config.json").write_text("{not json")
     with pytest.raises(CheckpointError, match="junk/config.json: file: not valid JSON"):
         load_checkpoint(tmp_path / "junk")
+
+
+def test_config_hash_and_size_limits(checkpoint, tmp_path):
+    """A changed normalisation (same shapes) is refused by the hash; sizes have upper bounds
+    that name the field and the limit, checked before any network is built."""
+    bad = _copy(checkpoint, tmp_path / "norm")
+    c = json.loads((bad / "config.json").read_text())
+    c["config"]["pos_mean"] = [0.0, 0.0, 0.0]
+    (bad / "config.json").write_text(json.dumps(c))
+    with pytest.raises(CheckpointError, match=r"norm/config.json: checkpoint_sha256"):
+        load_checkpoint(bad)
+    for key, value, limit in (("feature_dim", 100000, "4096"), ("channels", [16, 32, 32, 5000],
+                                                                 "1024"),
+                              ("horizon", 10**6, "1000"), ("image_size", 4096, "512")):
+        bad = _copy(checkpoint, tmp_path / key)
+        c = json.loads((bad / "config.json").read_text())
+        c["config"][key] = value
+        (bad / "config.json").write_text(json.dumps(c))
+        rehash_checkpoint(bad)  # consistently hashed: the bound alone must refuse it
+        with pytest.raises(CheckpointError, match=rf"config.json: config.{key}: .* exceeds the "
+                                                  rf"limit of {limit}"):
+            load_checkpoint(bad)
+    legacy = _copy(checkpoint, tmp_path / "legacy")
+    c = json.loads((legacy / "config.json").read_text())
+    del c["checkpoint_sha256"]
+    (legacy / "config.json").write_text(json.dumps(c))
+    with pytest.raises(CheckpointError, match=r"checkpoint_sha256: missing.*rehash_checkpoint"):
+        load_checkpoint(legacy)  # fails closed, saying how to re-hash
+    rehash_checkpoint(legacy)
+    assert load_checkpoint(legacy)[0].horizon == 5
 
 
 def test_pickled_code_is_refused(checkpoint, tmp_path):
@@ -148,6 +183,7 @@ def test_pickled_code_is_refused(checkpoint, tmp_path):
     c = json.loads((bad / "config.json").read_text())
     c["weights_sha256"] = hashlib.sha256((bad / "model.pt").read_bytes()).hexdigest()
     (bad / "config.json").write_text(json.dumps(c))
+    rehash_checkpoint(bad)
     with pytest.raises(CheckpointError, match="model.pt: file: not a weights-only torch file"):
         load_checkpoint(bad)
 

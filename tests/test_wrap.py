@@ -41,7 +41,8 @@ MALFORMED = {
     "nan_output.py": r"__call__\(\) output: nonfinite: poses contains NaN or inf",
     "reset_raises.py": r"reset\(\) raised RuntimeError: CUDA device not found",
     "call_raises.py": r"__call__\(\) raised KeyError: 'side_camera'",
-    "too_slow.py": r"first inference took 0\.\d+ s, more than the validation deadline of 0\.30 s",
+    "too_slow.py": r"first inference did not finish within the validation deadline of 0\.30 s "
+                   r"\(--deadline\): abandoned it",
     "two_candidates.py": r"2 candidate policies: hold \(object 'hold' \(callable\)\), down "
                          r"\(object 'down' \(native\)\); keep one or choose with --policy NAME",
     "time_not_increasing.py": r"output: malformed: times are not strictly increasing",
@@ -88,6 +89,10 @@ def test_malformed_plugin_exits_2_with_one_line_and_leaves_nothing_running(name,
     assert err[0].startswith(f"fp-adapter: error: plug-in {BAD / name} [")
     assert re.search(MALFORMED[name], err[0]), err[0]
     assert "Traceback" not in out.err and out.out.strip() == ""
+    for th in threading.enumerate():  # an abandoned first inference ends on its own (a daemon)
+        if th.name == "fp-validate-first-inference":
+            assert name == "too_slow.py" and th.daemon
+            th.join(5.0)
     assert threading.active_count() == threads, "a thread was left running"
     assert _pybullet_clients() == clients, "a simulator was left connected"
 
@@ -137,7 +142,8 @@ def test_two_candidates_run_when_one_is_chosen(capsys):
 EVAL_KEYS = {"task", "backend", "method", "policy", "privileged", "trials", "seed", "stages",
              "final", "success_rate", "pushed_distance_cm", "max_tilt_deg", "max_contact_force_n",
              "faults", "scheduler_faults", "inference_s_mean", "latency", "sim_s", "wall_s",
-             "per_trial", "note", "plugin", "validation", "variant"}
+             "per_trial", "note", "plugin", "validation", "variant", "global_inference_failures",
+             "local_inference_errors", "policy_stops", "phi_source", "seed_warning"}
 
 
 def _scripted_flip(trials: int, *extra: str) -> dict:
@@ -161,7 +167,8 @@ def test_scripted_stand_in_end_to_end_on_flip_pushes():
     assert set(res) == EVAL_KEYS
     assert res["task"] == "push-and-flip" and res["method"] == "global+scheduler"
     assert res["privileged"] is True and res["policy"] == "scripted-privileged"
-    assert res["trials"] == 2 and [t["seed"] for t in res["per_trial"]] == [0, 1]
+    assert res["trials"] == 2 and [t["seed"] for t in res["per_trial"]] == [20000, 20001]
+    assert res["seed_warning"] is None and res["local_inference_errors"] == 0
     assert res["stages"]["push"] == 1.0, "the push stage succeeds with the privileged stand-in"
     assert 0.0 <= res["stages"]["flip"] <= 1.0 and res["final"] == res["stages"]["flip"]
     assert res["pushed_distance_cm"] < 5.0 and res["max_contact_force_n"] > 2.0
