@@ -46,6 +46,9 @@ __all__ = [
     "make_planner",
 ]
 
+_I3 = np.eye(3)
+_I3.setflags(write=False)  # a shared constant: each use builds a new array
+
 
 @dataclass(frozen=True)
 class PlannerLimits:
@@ -92,9 +95,9 @@ def right_jacobian(r: np.ndarray) -> np.ndarray:
     t2 = float(r @ r)
     K = skew(r)
     if t2 < 1e-10:
-        return np.eye(3) - 0.5 * K + (1.0 / 6.0) * K @ K
+        return _I3 - 0.5 * K + (1.0 / 6.0) * K @ K
     t = math.sqrt(t2)
-    return np.eye(3) - (1.0 - math.cos(t)) / t2 * K + (t - math.sin(t)) / (t2 * t) * K @ K
+    return _I3 - (1.0 - math.cos(t)) / t2 * K + (t - math.sin(t)) / (t2 * t) * K @ K
 
 
 def right_jacobian_inverse(r: np.ndarray) -> np.ndarray:
@@ -106,9 +109,9 @@ def right_jacobian_inverse(r: np.ndarray) -> np.ndarray:
     t2 = float(r @ r)
     K = skew(r)
     if t2 < 1e-10:
-        return np.eye(3) + 0.5 * K + (1.0 / 12.0) * K @ K
+        return _I3 + 0.5 * K + (1.0 / 12.0) * K @ K
     t = math.sqrt(t2)
-    return np.eye(3) + 0.5 * K + (1.0 / t2 - (1.0 + math.cos(t)) / (2.0 * t * math.sin(t))) * K @ K
+    return _I3 + 0.5 * K + (1.0 / t2 - (1.0 + math.cos(t)) / (2.0 * t * math.sin(t))) * K @ K
 
 
 def _clip_norm(x: np.ndarray, limit: np.ndarray, frac: float) -> np.ndarray:

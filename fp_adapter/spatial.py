@@ -41,6 +41,9 @@ __all__ = [
     "frame_with_z",
 ]
 
+_I3 = np.eye(3)
+_I3.setflags(write=False)  # a shared constant: every use builds a new array from it
+
 
 def quat_normalize(q: np.ndarray) -> np.ndarray:
     """Return ``q`` (``[w, x, y, z]``) scaled to unit norm with ``w >= 0``.
@@ -48,7 +51,9 @@ def quat_normalize(q: np.ndarray) -> np.ndarray:
     Raises ``ValueError`` for a zero or non-finite quaternion: a silent identity would hide a bug.
     """
     q = np.asarray(q, dtype=float)
-    n = float(np.linalg.norm(q))
+    # np.linalg.norm(q) without its dispatch overhead: the same ravel and dot, so the same bits.
+    flat = q.ravel(order="K")
+    n = math.sqrt(flat.dot(flat))
     if q.shape != (4,) or not math.isfinite(n) or n < 1e-12:
         raise ValueError(f"invalid quaternion {q!r}: need 4 finite values with non-zero norm")
     q = q / n
@@ -57,7 +62,7 @@ def quat_normalize(q: np.ndarray) -> np.ndarray:
 
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:
     """Rotation matrix of a unit quaternion ``[w, x, y, z]`` (normalised first)."""
-    w, x, y, z = quat_normalize(q)
+    w, x, y, z = quat_normalize(q).tolist()  # Python floats: the same IEEE arithmetic, faster
     return np.array(
         [
             [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
@@ -70,6 +75,28 @@ def quat_to_matrix(q: np.ndarray) -> np.ndarray:
 def matrix_to_quat(R: np.ndarray) -> np.ndarray:
     """Unit quaternion ``[w, x, y, z]`` (``w >= 0``) of a rotation matrix (Shepperd's method)."""
     R = np.asarray(R, dtype=float)
+    if R.shape != (3, 3):
+        return _matrix_to_quat_indexed(R)
+    # Python floats instead of numpy scalars: the same IEEE arithmetic, several times faster.
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R.tolist()
+    tr = r00 + r11 + r22
+    if tr > 0.0:
+        s = 2.0 * math.sqrt(tr + 1.0)
+        q = [0.25 * s, (r21 - r12) / s, (r02 - r20) / s, (r10 - r01) / s]
+    elif r00 > r11 and r00 > r22:
+        s = 2.0 * math.sqrt(1.0 + r00 - r11 - r22)
+        q = [(r21 - r12) / s, 0.25 * s, (r01 + r10) / s, (r02 + r20) / s]
+    elif r11 > r22:
+        s = 2.0 * math.sqrt(1.0 + r11 - r00 - r22)
+        q = [(r02 - r20) / s, (r01 + r10) / s, 0.25 * s, (r12 + r21) / s]
+    else:
+        s = 2.0 * math.sqrt(1.0 + r22 - r00 - r11)
+        q = [(r10 - r01) / s, (r02 + r20) / s, (r12 + r21) / s, 0.25 * s]
+    return quat_normalize(np.array(q))
+
+
+def _matrix_to_quat_indexed(R: np.ndarray) -> np.ndarray:
+    """:func:`matrix_to_quat` by element indexing (any array whose ``[:3, :3]`` is the rotation)."""
     tr = R[0, 0] + R[1, 1] + R[2, 2]
     if tr > 0.0:
         s = 2.0 * math.sqrt(tr + 1.0)
@@ -119,6 +146,9 @@ def quat_conjugate(q: np.ndarray) -> np.ndarray:
 
 def skew(v: np.ndarray) -> np.ndarray:
     """3x3 matrix ``[v]x`` with ``skew(a) @ b == cross(a, b)``."""
+    if isinstance(v, np.ndarray) and v.shape == (3,) and v.dtype == np.float64:
+        a, b, c = v.tolist()  # the 1 kHz path: Python floats, one flat array (same values)
+        return np.array((0.0, -c, b, c, 0.0, -a, -b, a, 0.0)).reshape(3, 3)
     return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
@@ -144,8 +174,8 @@ def rotvec_to_matrix(rv: np.ndarray) -> np.ndarray:
     th = math.sqrt(float(rv @ rv))
     K = skew(rv)
     if th < 1e-8:
-        return np.eye(3) + K + 0.5 * K @ K
-    return np.eye(3) + math.sin(th) / th * K + (1.0 - math.cos(th)) / (th * th) * K @ K
+        return _I3 + K + 0.5 * K @ K
+    return _I3 + math.sin(th) / th * K + (1.0 - math.cos(th)) / (th * th) * K @ K
 
 
 def matrix_to_rotvec(R: np.ndarray) -> np.ndarray:
