@@ -747,9 +747,19 @@ def bench_local_policy_cmd(ckpt: str | None, steps: int, threads: int, loaded: b
               help="Cap on simulated seconds per trial [default: the task's duration].")
 @click.option("--demos", type=click.Path(exists=True, file_okay=False), default=None,
               help="Demonstrations whose contact-force band the plots and in_band_fraction use.")
+@click.option("--router", type=click.Choice(["contact-gated", "paper"]), default="contact-gated",
+              show_default=True,
+              help="contact-gated: no force axes while the measured contact force is below the "
+                   "gate (a departure from the paper, see docs/evaluation.md); paper: the mask "
+                   "alone (the ablation).")
 @click.option("--contact-gate", "contact_gate_n", type=click.FloatRange(0.0, 500.0, min_open=True),
-              default=None, help="Router contact gate (N): no force axes while the measured "
-                                 "contact force is below it (opt-in; not in the paper).")
+              default=None, help="Gate of the contact-gated router (N) [default: 1].")
+@click.option("--stiffness", default=None, metavar="K1,...,K6",
+              help="Override the task's Cartesian impedance (N/m x3, N*m/rad x3, TCP axes).")
+@click.option("--max-contact-wrench", default=None, metavar="W1,...,W6",
+              help="Override the task's max contact wrench (N x3, N*m x3, force-frame axes).")
+@click.option("--force-axis-speed", default=None, metavar="V,W",
+              help="Override the task's force-axis speed cap (m/s, rad/s).")
 @click.option("--video", is_flag=True, help="Save an annotated mp4 per trial.")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), default="results",
               show_default=True, help="Results directory (JSON, traces, plots, videos).")
@@ -762,8 +772,10 @@ def eval_cmd(task: str, backend: str, policy: str, policy_name: str | None,
              seed: int, workers: int, executor: str, variant: str, push_force: str | None,
              push_duration: float, push_delay: float, push_trigger: str, push_link: str | None,
              latency_s: float | None, local_latency_s: float | None, image_size: int | None,
-             max_seconds: float | None, demos: str | None, contact_gate_n: float | None,
-             video: bool, out_dir: str, overwrite: bool, as_json: bool) -> None:
+             max_seconds: float | None, demos: str | None, router: str,
+             contact_gate_n: float | None, stiffness: str | None,
+             max_contact_wrench: str | None, force_axis_speed: str | None, video: bool,
+             out_dir: str, overwrite: bool, as_json: bool) -> None:
     """Evaluate METHOD on TASK: stage-wise success over TRIALS held-out seeds, in parallel.
 
     Writes OUT/<task>__<backend>__<method>__<policy>[...].json (<policy>: the reference or
@@ -773,8 +785,11 @@ def eval_cmd(task: str, backend: str, policy: str, policy_name: str | None,
     stage_names, stages (accumulated stage-wise success, half credit as
     the paper), final, ci95 (95% CI per stage, as the paper's supplementary table),
     success_rate, pushed_distance_cm (+ _std, _max; flip), max_contact_force_n, faults,
-    scheduler_faults, local_authority_fraction, local, local_labels, local_train_backend,
-    variant, disturbance, in_band_fraction (with --demos), per_trial, command), a 50 Hz trace
+    scheduler_faults, free_space_engagements, controller_limits (the task's impedance, max
+    contact wrench and speed cap, or the --stiffness / --max-contact-wrench / --force-axis-speed
+    overrides), router, contact_gate_n, local_authority_fraction, local, local_labels,
+    local_train_backend, variant, disturbance, in_band_fraction (with --demos), per_trial,
+    command), a 50 Hz trace
     per trial, a force-profile plot and, with --video, an mp4 per trial. `fp-adapter report OUT`
     turns a directory of results into the paper's tables.
     """
@@ -799,7 +814,9 @@ def eval_cmd(task: str, backend: str, policy: str, policy_name: str | None,
                     variant=variant, options=parse_options(options), policy_name=policy_name,
                     latency_s=latency_s, local_latency_s=local_latency_s,
                     image_size=image_size, max_seconds=max_seconds, disturbance=disturbance,
-                    demos=demos, video=video, contact_gate_n=contact_gate_n)
+                    demos=demos, video=video, contact_gate_n=contact_gate_n, router=router,
+                    controller_limits=_limit_overrides(stiffness, max_contact_wrench,
+                                                       force_axis_speed))
     bar = None
     if not as_json:
         from tqdm import tqdm
@@ -829,6 +846,22 @@ def eval_cmd(task: str, backend: str, policy: str, policy_name: str | None,
     click.echo(stage_line(res))
     click.echo(f"wrote {written['result']}" + (f", {written['plot']}" if "plot" in written
                                                  else ""))
+
+
+def _limit_overrides(stiffness: str | None, max_contact_wrench: str | None,
+                     force_axis_speed: str | None) -> dict | None:
+    """The ``EvalSpec.controller_limits`` of the eval options (None: the task's limits)."""
+    out = {}
+    for opt, key, value in (("--stiffness", "stiffness", stiffness),
+                            ("--max-contact-wrench", "max_contact_wrench", max_contact_wrench),
+                            ("--force-axis-speed", "max_force_axis_speed", force_axis_speed)):
+        if value is None:
+            continue
+        try:
+            out[key] = [float(x) for x in value.split(",")]
+        except ValueError:
+            raise ValueError(f"{opt} {value!r}: expected comma-separated numbers") from None
+    return out or None
 
 
 @cli.command("report")

@@ -25,6 +25,11 @@ check under ``validation.local``),
 ``plots/<name>_force.png`` (contact-force profiles against the demos' band) and, with ``video``,
 ``videos/<name>/trial_<seed>.mp4``. Every file is written atomically, and an existing result is
 never replaced unless asked (:func:`write_results`).
+
+The result records the router (``router``: ``"contact-gated"``, the default, or ``"paper"``, and
+``contact_gate_n``) and the controller limits every trial commanded (``controller_limits``: the
+task's, ``source`` ``"task:<name>"``, or ``EvalSpec.controller_limits`` overrides, ``source``
+``"override"``); a non-default router or gate is also part of the file name.
 """
 
 from __future__ import annotations
@@ -46,6 +51,7 @@ from typing import Any
 import numpy as np
 
 from fp_adapter.rollout import METHODS, RolloutConfig, resolve_task, summarize
+from fp_adapter.router import DEFAULT_CONTACT_GATE_N, DEFAULT_ROUTER, PAPER, router_config
 from fp_adapter.seeds import overlap_warning
 
 __all__ = [
@@ -73,7 +79,11 @@ class EvalSpec:
     """One evaluation (see the CLI's help for each field). ``policy``: a plug-in file, an
     installed policy name or a name of :data:`REFERENCE_POLICIES`; ``policy_name`` picks one of
     several policies in a file. ``disturbance``: keyword arguments of ``sims.env.Disturbance``
-    (an external push on the arm), or None."""
+    (an external push on the arm), or None. ``router``: ``"contact-gated"`` (default) or
+    ``"paper"`` (:func:`fp_adapter.router.router_config`); ``contact_gate_n``: the gate (N) of the
+    contact-gated router (None: 1 N). ``controller_limits``: overrides of the task's
+    :class:`~sims.tasks.base.ContactLimits` fields (``stiffness``, ``max_contact_wrench``,
+    ``max_force_axis_speed``), or None."""
 
     task: str
     policy: str
@@ -96,10 +106,17 @@ class EvalSpec:
     video: bool = False
     threads: int = 1
     contact_gate_n: float | None = None
+    router: str = DEFAULT_ROUTER
+    controller_limits: dict | None = None
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
             raise ValueError(f"unknown method {self.method!r}; methods are {', '.join(METHODS)}")
+        router_config(self.router, self.contact_gate_n)  # raises for a bad router / gate
+        if self.controller_limits is not None:
+            from fp_adapter.rollout import check_limit_overrides
+
+            check_limit_overrides(self.controller_limits)
         if (self.method == "force-policy") != (self.local is not None):
             raise ValueError("method force-policy needs --local CKPT" if self.local is None else
                              f"--local is only used by method force-policy, not {self.method!r}")
@@ -164,8 +181,15 @@ def result_name(spec: EvalSpec, policy: str, labels: str | None, local_phi: str 
         parts.append(spec.variant)
     if spec.disturbance:
         parts.append("push")
-    if getattr(spec, "contact_gate_n", None):
-        parts.append(f"gate{spec.contact_gate_n:g}N")
+    if spec.method == "force-policy":
+        router = getattr(spec, "router", None) or DEFAULT_ROUTER
+        gate = getattr(spec, "contact_gate_n", None)
+        if router == PAPER:
+            parts.append("paper-router")
+        elif gate is not None and gate != DEFAULT_CONTACT_GATE_N:
+            parts.append(f"gate{gate:g}N")
+    if getattr(spec, "controller_limits", None):
+        parts.append("limits-override")
     return "__".join(_slug(p) for p in parts)
 
 
@@ -220,7 +244,8 @@ class _Worker:
             latency_s=spec.latency_s, image_size=size, cameras=cameras,
             max_duration_s=spec.max_seconds, method=spec.method,
             local_latency_s=spec.local_latency_s, variant=spec.variant, trace=True,
-            contact_gate_n=spec.contact_gate_n)
+            contact_gate_n=spec.contact_gate_n, router=spec.router,
+            controller_limits=spec.controller_limits)
         self.env = make_env(task, spec.backend, size, cameras, pm, spec.variant)
         if spec.video:
             self.env.cameras = (*self.env.cameras, _video_camera())
@@ -426,7 +451,9 @@ def run_eval(spec: EvalSpec, on_trial: Callable[[dict], None] | None = None) -> 
     info, trials = run(spec, seeds, on_trial or (lambda r: None))
     cfg = RolloutConfig(task=resolve_task(spec.task), backend=spec.backend, trials=spec.trials,
                         seed=spec.seed, latency_s=spec.latency_s, method=spec.method,
-                        local_latency_s=spec.local_latency_s, variant=spec.variant)
+                        local_latency_s=spec.local_latency_s, variant=spec.variant,
+                        contact_gate_n=spec.contact_gate_n, router=spec.router,
+                        controller_limits=spec.controller_limits)
     names = tuple(info["stage_names"])
     res = summarize(trials, cfg, info["policy"], info["privileged"], names)
     res["stage_names"] = list(names)
@@ -442,7 +469,6 @@ def run_eval(spec: EvalSpec, on_trial: Callable[[dict], None] | None = None) -> 
                 "seed_warning": overlap_warning(seeds, info["seed_sources"])})
     res.update({"plugin": info["plugin"], "validation": info["validation"],
                 "disturbance": _effective_disturbance(spec.disturbance),
-                "contact_gate_n": spec.contact_gate_n,
                 "workers": spec.workers,
                 "executor": spec.executor})
     if spec.demos is not None:
@@ -488,7 +514,8 @@ def write_results(res: dict, out_dir: str | os.PathLike, command: str | None = N
     out = Path(out_dir)
     labels = res.get("local_labels")
     spec_like = _NameSpec(res["task"], res["backend"], res["method"], res["variant"],
-                          res.get("disturbance"), res.get("contact_gate_n"))
+                          res.get("disturbance"), res.get("contact_gate_n"), res.get("router"),
+                          (res.get("controller_limits") or {}).get("source") == "override")
     phi = res.get("phi_source", res.get("local_phi"))
     name = result_name(spec_like, res.get("policy_label", res["policy"]), labels,  # type: ignore[arg-type]
                        phi, res.get("local_train_backend"))
@@ -545,6 +572,8 @@ class _NameSpec:
     variant: str
     disturbance: dict | None
     contact_gate_n: float | None = None
+    router: str | None = None
+    controller_limits: bool = False
 
 
 def _write_json_atomic(path: Path, obj: Any) -> None:
@@ -576,9 +605,14 @@ def stage_line(res: dict) -> str:
     st = "  ".join(f"{k} {100 * v:.1f}%" for k, v in res["stages"].items())
     lo, hi = res["ci95"][res["stage_names"][-1]]
     extra = f"  d {res['pushed_distance_cm']:.3f} cm" if "pushed_distance_cm" in res else ""
+    lim = res.get("controller_limits")
+    limit = f" (limit {max(lim['max_contact_wrench'][:3]):g} N)" if lim else ""
+    free = (f"  free-space engagements {res['free_space_engagements']}"
+            if "free_space_engagements" in res else "")
+    router = f"  router {res['router']}" if res.get("router") else ""
     return (f"{res['task']} {res['backend']} {res['method']} ({res['policy']}): {st}  final "
             f"{100 * res['final']:.1f}% [{100 * lo:.1f}, {100 * hi:.1f}]{extra}  max |f| "
-            f"{res['max_contact_force_n']:.1f} N  faults {res['faults']}")
+            f"{res['max_contact_force_n']:.1f} N{limit}  faults {res['faults']}{free}{router}")
 
 
 def summary_view(res: dict, keep: Sequence[str] = ()) -> dict:
@@ -589,6 +623,7 @@ def summary_view(res: dict, keep: Sequence[str] = ()) -> dict:
                                                               "pushed_distance_cm",
                                                               "in_band_fraction",
                                                               "local_authority_fraction",
-                                                              "controller_fault", *keep)}
+                                                              "controller_fault",
+                                                              "free_space_engagements", *keep)}
                         for tr in res["per_trial"]]
     return out

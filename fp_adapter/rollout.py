@@ -39,11 +39,24 @@ wall time of its calls inside the rollout, ms, pooled over trials) and ``local_f
 A force-policy trial whose local policy never produced a valid output is scored as a failure of
 the method: every stage 0 and ``success`` False, with ``stages_measured`` and the reason in
 ``local_fallback``. ``trace=True`` keeps a 50 Hz trace per trial (``t``, ``wrench``,
-``tcp_pose``, ``authority``) under the key ``trace`` of each trial.
+``tcp_pose``, ``authority``) under the key ``trace`` of each trial. Every result also has
+``free_space_engagements`` (engagements of force control without contact,
+:mod:`fp_adapter.free_space`, summed; per trial also ``engaged_without_contact_s``),
+``controller_limits`` (the impedance, max contact wrench and force-axis speed cap commanded, with
+their ``source``: ``"task:<name>"`` or ``"override"``), ``router`` and ``contact_gate_n`` (method
+``force-policy``; else None).
+
+**Controller limits.** Every trial commands its task's :class:`~sims.tasks.base.ContactLimits`
+(``Task.contact_limits``: Cartesian impedance, max contact wrench, force-axis speed cap), checked
+against the controller's ``ControllerLimits``; they replace those fields of
+``SchedulerConfig.command`` and bound the local policy's reference wrench
+(``SchedulerConfig.max_wrench``). ``RolloutConfig.controller_limits`` overrides fields of them
+explicitly; the result says which.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Callable
@@ -52,15 +65,18 @@ from typing import Any
 
 import numpy as np
 
+from fp_adapter.free_space import engaged_without_contact_s, free_space_engagements
 from fp_adapter.hybrid_controller import CommandRejected, ControllerFault
 from fp_adapter.robot_interface import SimRobot
-from fp_adapter.router import RouterConfig
+from fp_adapter.router import DEFAULT_ROUTER, router_config
 from fp_adapter.scheduler import Observation, Scheduler, SchedulerConfig, SimulatedRunner
 
 __all__ = [
     "METHOD",
     "METHODS",
     "scheduler_config",
+    "resolve_contact_limits",
+    "check_limit_overrides",
     "RolloutConfig",
     "PrivilegedFeed",
     "resolve_task",
@@ -94,7 +110,11 @@ class RolloutConfig:
     ``image_size``: square camera renders (px); ``cameras``: names of ``default_cameras`` to
     render (None: all). ``max_duration_s``: cap on simulated seconds per trial (None: the task's
     duration). ``tail_s``: simulated seconds kept after success. ``stop_on_fault``: end a trial
-    when the controller latches a fault. ``scheduler``: the scheduler's configuration.
+    when the controller latches a fault. ``scheduler``: the scheduler's configuration (its
+    router by default: ``router`` with ``contact_gate_n``, :func:`fp_adapter.router.router_config`;
+    its impedance, max contact wrench and speed cap are replaced by the task's limits in each
+    trial). ``controller_limits``: explicit overrides of the task's limits, a dict of
+    :class:`~sims.tasks.base.ContactLimits` fields (None: the task's own).
     """
 
     task: str = "push-and-flip"
@@ -113,13 +133,17 @@ class RolloutConfig:
     variant: str = "default"
     trace: bool = False
     contact_gate_n: float | None = None
+    router: str = DEFAULT_ROUTER
+    controller_limits: dict | None = None
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
             raise ValueError(f"unknown method {self.method!r}; methods are {', '.join(METHODS)}")
         if self.scheduler is None:
             object.__setattr__(self, "scheduler",
-                               scheduler_config(self.method, self.contact_gate_n))
+                               scheduler_config(self.method, self.contact_gate_n, self.router))
+        if self.controller_limits is not None:
+            check_limit_overrides(self.controller_limits)
         if self.local_latency_s is not None and not (math.isfinite(self.local_latency_s)
                                                      and self.local_latency_s >= 0):
             raise ValueError(f"local_latency_s must be finite and >= 0 s, got "
@@ -133,14 +157,51 @@ class RolloutConfig:
             raise ValueError(f"max_duration_s must be > 0 s, got {self.max_duration_s}")
 
 
-def scheduler_config(method: str, contact_gate_n: float | None = None) -> SchedulerConfig:
+def scheduler_config(method: str, contact_gate_n: float | None = None,
+                     router: str = DEFAULT_ROUTER) -> SchedulerConfig:
     """The execution layer of ``method``: ``global`` plays whole chunks after blocking inference
     with linear interpolation; the others use the scheduler's defaults (DTW, ruckig). The DTW
-    time is fixed at 1 ms so that simulated runs are reproducible. ``contact_gate_n``: the
-    router's opt-in contact gate (N; :class:`~fp_adapter.router.RouterConfig`)."""
+    time is fixed at 1 ms so that simulated runs are reproducible. ``router`` with
+    ``contact_gate_n`` (N): the router (:func:`fp_adapter.router.router_config`; the default is
+    the contact-gated one, ``"paper"`` the mask-only router of the paper)."""
+    rc = router_config(router, contact_gate_n)
     if method == "global":
-        return SchedulerConfig(mode="sequential", interpolation="linear", dtw_time=1e-3)
-    return SchedulerConfig(dtw_time=1e-3, router=RouterConfig(contact_gate_n=contact_gate_n))
+        return SchedulerConfig(mode="sequential", interpolation="linear", dtw_time=1e-3,
+                               router=rc)
+    return SchedulerConfig(dtw_time=1e-3, router=rc)
+
+
+def check_limit_overrides(overrides: dict) -> None:
+    """Raise ``ValueError`` for an override dict whose keys are not
+    :class:`~sims.tasks.base.ContactLimits` fields or whose values it rejects."""
+    from sims.tasks.base import ContactLimits
+
+    names = {f.name for f in dataclasses.fields(ContactLimits)}
+    unknown = sorted(set(overrides) - names)
+    if unknown:
+        raise ValueError(f"controller_limits: unknown field(s) {unknown}; fields are "
+                         f"{sorted(names)}")
+    ContactLimits(**overrides)  # shapes and signs, before any trial runs
+
+
+def resolve_contact_limits(task: Any, overrides: dict | None, controller_limits: Any):
+    """The :class:`~sims.tasks.base.ContactLimits` a trial of ``task`` commands and their source:
+    ``(task.contact_limits, "task:<name>")``, or with ``overrides`` (a dict of its fields)
+    applied, ``(..., "override")``. Raises ``ValueError`` unless they are within
+    ``controller_limits`` (the controller's ``ControllerLimits``)."""
+    from sims.tasks.base import ContactLimits
+
+    base = getattr(task, "contact_limits", None)
+    if not isinstance(base, ContactLimits):
+        raise ValueError(f"task {getattr(task, 'name', task)!r}: contact_limits must be a "
+                         f"ContactLimits, got {type(base).__name__}")
+    if overrides:
+        check_limit_overrides(overrides)
+        limits, source = dataclasses.replace(base, **overrides), "override"
+    else:
+        limits, source = base, f"task:{task.name}"
+    limits.check_within(controller_limits, f"controller limits ({source})")
+    return limits, source
 
 
 class PrivilegedFeed:
@@ -254,7 +315,10 @@ def run_trial(policy: Any, env: Any, seed: int, config: RolloutConfig,
         feed.robot = robot
     timed = _Timed(policy)
     timed_local = None if local is None else _Timed(local)
-    c = config.scheduler
+    limits, limits_source = resolve_contact_limits(env.task, config.controller_limits,
+                                                   env.ctl.s.limits)
+    c = dataclasses.replace(config.scheduler, max_wrench=limits.max_contact_wrench,
+                            command={**config.scheduler.command, **limits.command_fields()})
     sched = Scheduler(timed, local_policy=timed_local, config=c,
                       obs_fn=lambda t: robot.observation())
     lat, llat = config.latency_s, config.local_latency_s
@@ -271,6 +335,9 @@ def run_trial(policy: Any, env: Any, seed: int, config: RolloutConfig,
     stop_reason = None
     per_exec = int(round(c.dt_exec / c.dt_control))
     trace = _Trace() if config.trace else None
+    steps_t: list[float] = []  # the 50 Hz steps: time (s), force control on, |f| (N)
+    steps_engaged: list[bool] = []
+    steps_f: list[float] = []
     local_steps = steps = 0
     k = 0
     try:
@@ -283,6 +350,9 @@ def run_trial(policy: Any, env: Any, seed: int, config: RolloutConfig,
             if k % per_exec == 0:  # the 50 Hz execution steps
                 steps += 1
                 local_steps += out.authority == "local"
+                steps_t.append(r.t)
+                steps_engaged.append(any(out.command.force_axes))
+                steps_f.append(float(np.linalg.norm(r.wrench[:3])))
                 if trace is not None:
                     trace.add(r.t, r.tcp_pose, r.wrench, out.authority == "local")
                 if on_step is not None:
@@ -316,6 +386,12 @@ def run_trial(policy: Any, env: Any, seed: int, config: RolloutConfig,
         "sim_s": round(float(env.be.t), 3),
         "wall_s": round(time.perf_counter() - wall0, 3),
         "max_contact_force_n": round(robot.max_force_n, 3),
+        "free_space_engagements": free_space_engagements(steps_t, steps_engaged, steps_f),
+        "engaged_without_contact_s": round(engaged_without_contact_s(steps_t, steps_engaged,
+                                                                     steps_f), 3),
+        "controller_limits": {**limits.to_json(), "source": limits_source,
+                              **({"overridden": sorted(config.controller_limits)}
+                                 if limits_source == "override" else {})},
         **env.task.metrics(env.be),
         "controller_fault": fault,
         "stop_reason": stop_reason,
@@ -375,7 +451,8 @@ def summarize(trials: list[dict], config: RolloutConfig, policy: str = "",
     stages = {n: round(float(np.mean([tr["stages"][n] for tr in trials])), 4) for n in names}
     skip = ("seed", "sim_s", "wall_s", "max_contact_force_n", "command_rejections",
             "inference_calls", "inference_s_mean", "local_authority_fraction",
-            "global_inference_failures", "local_inference_errors")
+            "global_inference_failures", "local_inference_errors",
+            "free_space_engagements")
     metric_keys = list(dict.fromkeys(
         k for tr in trials for k, v in tr.items()
         if k not in skip and isinstance(v, (int, float)) and not isinstance(v, bool)))
@@ -406,6 +483,7 @@ def summarize(trials: list[dict], config: RolloutConfig, policy: str = "",
                                              for tr in trials)),
         "local_inference_errors": int(sum(tr.get("local_inference_errors", 0) for tr in trials)),
         "policy_stops": int(sum(tr.get("stop_reason") is not None for tr in trials)),
+        **_limits_and_router(trials, config),
         "inference_s_mean": round(float(np.mean(lat)), 5) if lat else None,
         "latency": "measured" if config.latency_s is None else config.latency_s,
         "sim_s": round(sum(tr["sim_s"] for tr in trials), 3),
@@ -421,6 +499,25 @@ def summarize(trials: list[dict], config: RolloutConfig, policy: str = "",
         raw = [np.asarray(tr.pop("local_call_ms"), float) for tr in trials if "local_call_ms" in tr]
         if raw:
             out["local_latency_ms"] = _quantiles_ms(np.concatenate(raw))
+    return out
+
+
+def _limits_and_router(trials: list[dict], config: RolloutConfig) -> dict:
+    """``free_space_engagements`` (summed), ``controller_limits`` (one for all trials), ``router``
+    and ``contact_gate_n``; the first two only when every trial records them."""
+    out: dict = {}
+    if all("free_space_engagements" in tr for tr in trials):
+        out["free_space_engagements"] = int(sum(tr["free_space_engagements"] for tr in trials))
+    if all("controller_limits" in tr for tr in trials):
+        lims = [tr["controller_limits"] for tr in trials]
+        if any(x != lims[0] for x in lims):
+            raise ValueError(f"trials of one result commanded different controller limits: "
+                             f"{lims[0]} and {next(x for x in lims if x != lims[0])}")
+        out["controller_limits"] = lims[0]
+    rc = config.scheduler.router
+    local = config.method == "force-policy"
+    out["router"] = rc.name if local else None
+    out["contact_gate_n"] = rc.contact_gate_n if local else None
     return out
 
 

@@ -9,13 +9,24 @@ one ~0.5 s debounce, here engage and release have their own times). The local po
 while any axis is force-controlled. A missing or stale local output counts as "below threshold", so
 a silent local policy hands authority back to the global one after ``release_s``.
 
-By default the router never looks at the measured wrench: an unintended contact that the local
-policy does not flag in its mask leaves authority with the global policy, as the paper intends.
-``contact_gate_n`` (opt-in, not in the paper) additionally treats the mask as all zero while the
-measured contact force is below that many newtons, so a mask that fires in free space engages
-nothing and an engagement without contact is released after ``release_s``. Releasing authority
-clears every force axis (the authors' code left this as a TODO); the scheduler makes the pose target
-continuous across both kinds of switch.
+Two routers (:data:`ROUTERS`, built by :func:`router_config`):
+
+* ``"paper"`` (``contact_gate_n=None``, what ``RouterConfig()`` gives): the mask alone. The router
+  never looks at the measured wrench: an unintended contact that the local policy does not flag in
+  its mask leaves authority with the global policy, as the paper intends; and a mask that fires in
+  free space engages force axes there.
+* ``"contact-gated"`` (the deployment's default, :data:`DEFAULT_ROUTER`; a departure from the
+  paper): the mask counts as all zero while the measured contact-force norm is below
+  ``contact_gate_n`` (:data:`DEFAULT_CONTACT_GATE_N`, 1 N: the controller's contact threshold).
+  A mask that fires in free space engages nothing, and an engagement whose contact is lost is
+  released after ``release_s``. Why: out of contact a force axis drives the tool at the force-axis
+  speed cap until it meets something, and a false-positive mask on scrape drove it into the rigid
+  table (400-970 N impacts, controller faults). Touch-down still works: until contact the global
+  policy keeps authority and its position targets carry the tool onto the surface; the local
+  policy takes over once contact has lasted ``engage_s``.
+
+Releasing authority clears every force axis (the authors' code left this as a TODO); the scheduler
+makes the pose target continuous across both kinds of switch.
 """
 
 from __future__ import annotations
@@ -25,11 +36,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["RouterConfig", "RouterDecision", "Router", "GLOBAL", "LOCAL"]
+__all__ = ["RouterConfig", "RouterDecision", "Router", "GLOBAL", "LOCAL", "ROUTERS",
+           "PAPER", "CONTACT_GATED", "DEFAULT_ROUTER", "DEFAULT_CONTACT_GATE_N", "router_config"]
 
 GLOBAL = "global"
 LOCAL = "local"
 _NO_AXES = (False,) * 6
+PAPER = "paper"
+CONTACT_GATED = "contact-gated"
+ROUTERS = (CONTACT_GATED, PAPER)
+DEFAULT_ROUTER = CONTACT_GATED
+DEFAULT_CONTACT_GATE_N = 1.0  # N: ControllerSettings.contact_threshold, "in contact" for the law
 
 
 @dataclass(frozen=True)
@@ -55,6 +72,28 @@ class RouterConfig:
         if self.contact_gate_n is not None and not (math.isfinite(self.contact_gate_n)
                                                     and self.contact_gate_n > 0):
             raise ValueError(f"contact_gate_n must be None or > 0 N, got {self.contact_gate_n}")
+
+    @property
+    def name(self) -> str:
+        """``"paper"`` (mask only) or ``"contact-gated"`` (module docstring)."""
+        return PAPER if self.contact_gate_n is None else CONTACT_GATED
+
+
+def router_config(name: str = DEFAULT_ROUTER, contact_gate_n: float | None = None,
+                  **kw) -> RouterConfig:
+    """The :class:`RouterConfig` of router ``name`` (:data:`ROUTERS`): ``"contact-gated"`` with
+    ``contact_gate_n`` N (None: :data:`DEFAULT_CONTACT_GATE_N`), or ``"paper"``, which takes no
+    gate. ``kw``: the other :class:`RouterConfig` fields. Raises ``ValueError`` for an unknown
+    name or a gate given to the paper's router."""
+    if name not in ROUTERS:
+        raise ValueError(f"unknown router {name!r}; routers are {', '.join(ROUTERS)}")
+    if name == PAPER:
+        if contact_gate_n is not None:
+            raise ValueError(f"the paper's router has no contact gate (got contact_gate_n="
+                             f"{contact_gate_n}); use router {CONTACT_GATED!r}")
+        return RouterConfig(contact_gate_n=None, **kw)
+    gate = DEFAULT_CONTACT_GATE_N if contact_gate_n is None else contact_gate_n
+    return RouterConfig(contact_gate_n=gate, **kw)
 
 
 @dataclass(frozen=True)

@@ -111,15 +111,27 @@ def test_demos_band_gives_in_band_fractions(tmp_path, capsys):
     assert f is None or 0.0 <= f <= 1.0
 
 
-def test_contact_gate_is_recorded_and_named(tiny_ckpt, tmp_path, capsys):
-    code, res = _eval(["--task", "flip", "--policy", "scripted-privileged", "--local",
-                       str(tiny_ckpt), "--trials", "1", "--latency", "0.05", "--max-seconds", "0.6",
-                       "--contact-gate", "1.0", "--out", str(tmp_path), "--json"], capsys)
+def test_router_and_gate_are_recorded_and_named(tiny_ckpt, tmp_path, capsys):
+    common = ["--task", "flip", "--policy", "scripted-privileged", "--local", str(tiny_ckpt),
+              "--trials", "1", "--latency", "0.05", "--max-seconds", "0.6", "--json"]
+    code, res = _eval([*common, "--out", str(tmp_path / "d")], capsys)
     assert code == 0, res
-    assert res["contact_gate_n"] == 1.0
-    assert Path(res["files"]["result"]).name.endswith("__gate1N.json")
+    assert (res["router"], res["contact_gate_n"]) == ("contact-gated", 1.0)  # the default
+    assert Path(res["files"]["result"]).name == \
+        "push-and-flip__pybullet__force-policy__scripted-privileged.json"
     # in free space the gate keeps every force axis off, whatever the untrained mask says
-    assert res["local_authority_fraction"] == 0.0
+    assert res["local_authority_fraction"] == 0.0 and res["free_space_engagements"] == 0
+    assert res["controller_limits"]["source"] == "task:push-and-flip"
+    code, res = _eval([*common, "--contact-gate", "2", "--out", str(tmp_path / "g")], capsys)
+    assert code == 0 and res["contact_gate_n"] == 2.0
+    assert Path(res["files"]["result"]).name.endswith("__gate2N.json")
+    code, res = _eval([*common, "--router", "paper", "--max-contact-wrench", "40,40,40,20,20,20",
+                       "--out", str(tmp_path / "p")], capsys)
+    assert code == 0, res
+    assert (res["router"], res["contact_gate_n"]) == ("paper", None)
+    assert res["controller_limits"]["source"] == "override"
+    assert res["controller_limits"]["max_contact_wrench"] == [40.0] * 3 + [20.0] * 3
+    assert Path(res["files"]["result"]).name.endswith("__paper-router__limits-override.json")
 
 
 def test_wrap_runs_the_local_policy(tiny_ckpt, capsys):
@@ -154,6 +166,11 @@ def test_global_method_runs_sequentially_and_video_is_written(tmp_path, capsys):
     (["--method", "global", "--variant", "no-such-variant", "--workers", "2", "--trials", "2"],
      "no-such-variant"),
     (["--method", "global", "--push", "1,2"], None),
+    (["--method", "global", "--router", "paper", "--contact-gate", "1"], "no contact gate"),
+    (["--method", "global", "--stiffness", "1,2,3"], "stiffness must be 6 finite numbers"),
+    (["--method", "global", "--max-contact-wrench", "a,b"], "comma-separated numbers"),
+    (["--method", "global", "--max-contact-wrench", "300,50,50,30,30,30", "--max-seconds", "0.1"],
+     r"max_contact_wrench \[300.0"),
 ])
 def test_eval_errors_are_one_line_exit_2(args, message, capsys, tmp_path):
     code, err = _eval(["--task", "flip", "--policy", "scripted-privileged", "--trials", "1",

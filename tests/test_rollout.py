@@ -154,3 +154,32 @@ def test_summary_averages_a_metric_over_the_trials_that_have_it():
               {**base, "seed": 2, "scrape_force_mean_n": 20.0}]
     out = summarize(trials, RolloutConfig(task="scrape-easy"), stage_names=("contact",))
     assert out["scrape_force_mean_n"] == 16.0 and out["final"] == 1.0
+
+
+def test_summary_sums_free_space_engagements_and_records_limits_and_router():
+    lim = {"stiffness": [5000.0] * 3 + [300.0] * 3, "max_contact_wrench": [50.0] * 3 + [30.0] * 3,
+           "max_force_axis_speed": [0.05, 0.5], "source": "task:push-and-flip"}
+    base = {"stages": {"push": 1.0, "flip": 1.0}, "success": True, "sim_s": 1.0, "wall_s": 1.0,
+            "max_contact_force_n": 3.0, "controller_fault": None, "command_rejections": 0,
+            "scheduler": {}, "inference_calls": 1, "inference_s_mean": 0.01,
+            "controller_limits": lim, "engaged_without_contact_s": 0.0}
+    trials = [{**base, "seed": 0, "free_space_engagements": 2},
+              {**base, "seed": 1, "free_space_engagements": 0},
+              {**base, "seed": 2, "free_space_engagements": 1, "engaged_without_contact_s": 0.6}]
+    out = summarize(trials, RolloutConfig(method="force-policy"), stage_names=("push", "flip"))
+    assert out["free_space_engagements"] == 3  # summed, not averaged
+    assert out["engaged_without_contact_s"] == 0.2  # mean s per trial
+    assert out["controller_limits"] == lim
+    assert (out["router"], out["contact_gate_n"]) == ("contact-gated", 1.0)
+    paper = summarize(trials, RolloutConfig(method="force-policy", router="paper"))
+    assert (paper["router"], paper["contact_gate_n"]) == ("paper", None)
+    alone = summarize(trials, RolloutConfig(method="global+scheduler"))
+    assert (alone["router"], alone["contact_gate_n"]) == (None, None)  # no local policy to route
+    other = {**lim, "max_contact_wrench": [80.0] * 3 + [30.0] * 3}
+    with pytest.raises(ValueError, match="different controller limits"):
+        summarize([*trials, {**base, "seed": 3, "free_space_engagements": 0,
+                             "controller_limits": other}], RolloutConfig())
+    legacy = [{k: v for k, v in tr.items() if k not in ("free_space_engagements",
+                                                         "controller_limits")} for tr in trials]
+    out = summarize(legacy, RolloutConfig())
+    assert "free_space_engagements" not in out and "controller_limits" not in out

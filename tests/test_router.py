@@ -94,3 +94,36 @@ def test_contact_gate_blocks_engagement_without_contact_and_releases_on_loss():
     assert plain.update(0.0, on, contact_n=0.0).authority == "local"  # default: mask only
     with pytest.raises(ValueError, match="contact_gate_n"):
         RouterConfig(contact_gate_n=0.0)
+
+
+def test_named_routers():
+    from fp_adapter.router import DEFAULT_CONTACT_GATE_N, DEFAULT_ROUTER, ROUTERS, router_config
+
+    assert ROUTERS == ("contact-gated", "paper") and DEFAULT_ROUTER == "contact-gated"
+    gated = router_config()
+    assert gated.contact_gate_n == DEFAULT_CONTACT_GATE_N == 1.0 and gated.name == "contact-gated"
+    assert router_config("contact-gated", 2.5).contact_gate_n == 2.5
+    paper = router_config("paper", release_s=0.3)
+    assert paper.contact_gate_n is None and paper.name == "paper" and paper.release_s == 0.3
+    assert RouterConfig().name == "paper"  # the component alone is the paper's router
+    with pytest.raises(ValueError, match="no contact gate"):
+        router_config("paper", 1.0)
+    with pytest.raises(ValueError, match="unknown router 'gated'"):
+        router_config("gated")
+
+
+def test_gated_touch_down_engages_once_contact_has_lasted_engage_s():
+    # The mask fires 0.3 s before touch-down (position control carries the tool down meanwhile);
+    # contact at t = 0.3 s; force control starts engage_s later, not before.
+    from fp_adapter.router import router_config
+
+    r = Router(router_config(engage_s=0.2, release_s=0.5))
+    t = np.arange(40) * DT
+    f = np.where(t >= 0.3 - 1e-9, 5.0, 0.0)
+    decs = [r.update(ti, 0.9 * Z, contact_n=fi) for ti, fi in zip(t, f, strict=True)]
+    first_local = next(d.t for d in decs if d.authority == LOCAL)
+    assert first_local == pytest.approx(0.5)
+    assert all(d.force_axes == (False,) * 6 for d in decs if d.t < 0.5 - 1e-9)
+    paper = Router(router_config("paper", engage_s=0.2, release_s=0.5))
+    decs = [paper.update(ti, 0.9 * Z, contact_n=fi) for ti, fi in zip(t, f, strict=True)]
+    assert next(d.t for d in decs if d.authority == LOCAL) == pytest.approx(0.2)  # in free space

@@ -143,7 +143,9 @@ EVAL_KEYS = {"task", "backend", "method", "policy", "privileged", "trials", "see
              "final", "success_rate", "pushed_distance_cm", "max_tilt_deg", "max_contact_force_n",
              "faults", "scheduler_faults", "inference_s_mean", "latency", "sim_s", "wall_s",
              "per_trial", "note", "plugin", "validation", "variant", "global_inference_failures",
-             "local_inference_errors", "policy_stops", "phi_source", "seed_warning"}
+             "local_inference_errors", "policy_stops", "phi_source", "seed_warning",
+             "free_space_engagements", "engaged_without_contact_s", "controller_limits",
+             "router", "contact_gate_n"}
 
 
 def _scripted_flip(trials: int, *extra: str) -> dict:

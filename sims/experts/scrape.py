@@ -27,7 +27,7 @@ import math
 
 import numpy as np
 
-from fp_adapter.hybrid_controller import DEFAULT_MAX_CONTACT_WRENCH, MotionForceCommand
+from fp_adapter.hybrid_controller import MotionForceCommand
 from fp_adapter.spatial import (
     axis_angle_to_matrix,
     matrix_to_rotvec,
@@ -38,9 +38,6 @@ from sims.experts.base import Expert, force_z, frame_z, motion
 
 __all__ = ["ScrapeExpert", "blade_rotation", "slerp"]
 
-#: Translational max contact wrench for the hard variant (N): above the 50 N default so that the
-#: fault threshold (1.5x) sits well clear of the 35-50 N band.
-HARD_MAX_CONTACT_FORCE = 80.0
 MAX_RETRIES = 2
 
 
@@ -82,8 +79,7 @@ class ScrapeExpert(Expert):
         self.lat_off = float(u(-0.003, 0.003))
         self.pre = float(u(0.012, 0.02))
         self.post = float(u(0.01, 0.015))
-        f_max = HARD_MAX_CONTACT_FORCE if self.hard else DEFAULT_MAX_CONTACT_WRENCH[0]
-        self.mcw = (f_max, f_max, f_max, *DEFAULT_MAX_CONTACT_WRENCH[3:])
+        self.mcw = env.task.contact_limits.max_contact_wrench  # the task's (hard: 80 N)
         self.retry_step = float(u(2.0, 3.5))
         self.ease_s = float(u(0.2, 0.35))
         self.retries = 0

@@ -31,7 +31,7 @@ import numpy as np
 from fp_adapter.spatial import axis_angle_to_matrix, matrix_to_quat
 from sims.base import Backend, ObjectSpec
 from sims.robot import PLUG
-from sims.tasks.base import TABLE_TOP, GTFrame, Task, table_spec
+from sims.tasks.base import TABLE_TOP, ContactLimits, GTFrame, Task, table_spec
 
 __all__ = ["Plug"]
 
@@ -52,6 +52,19 @@ class Plug(Task):
     duration_s = 16.0
     power_source_prior = {"free": "structural", "insertion": "dissipative"}
     force_band_n = (60.0, 110.0)
+    #: The latch needs a sustained 65-80 N along the insertion axis, which the hole leaves
+    #: position-controlled (Table I): the Cartesian impedance builds it from the lag of the
+    #: target. As the expert commands it: 7000 N/m along tool z (the insertion axis; the top of the
+    #: expert's 5000-7000 N/m, so 80 N needs 11.4 mm of lag), 3000 N/m across and 200 N*m/rad, a
+    #: 2 cm/s cap on the force axes, 10 N*m on the torques; and 110 N of contact force, which the
+    #: expert allows along the axis. 110 N is declared on all three translational axes: the limit
+    #: is per axis of the force-control frame, which is the insertion frame only under the local
+    #: policy (under global authority it is world-aligned, the axis up to 15 deg off vertical);
+    #: the lateral axes are force-controlled at 0 N in contact, so the higher bound there costs
+    #: nothing. 110 N is within the robot's 120 N and below the Panda's ~150 N along the axis.
+    contact_limits = ContactLimits(stiffness=(3000.0, 3000.0, 7000.0, 200.0, 200.0, 200.0),
+                                   max_contact_wrench=(110.0, 110.0, 110.0, 10.0, 10.0, 10.0),
+                                   max_force_axis_speed=(0.02, 0.3))
 
     def sample(self, rng: np.random.Generator) -> dict:
         u = rng.uniform

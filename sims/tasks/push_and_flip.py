@@ -37,7 +37,7 @@ import numpy as np
 from fp_adapter.spatial import axis_angle_to_matrix, matrix_to_quat, quat_to_matrix
 from sims.base import Backend, ObjectSpec
 from sims.robot import PUSHER
-from sims.tasks.base import TABLE_TOP, GTFrame, Task, table_spec
+from sims.tasks.base import TABLE_TOP, ContactLimits, GTFrame, Task, table_spec
 
 __all__ = ["PushAndFlip", "SHAPES", "roll_free_frame"]
 
@@ -59,6 +59,11 @@ class PushAndFlip(Task):
     # the motion dominates the power (dissipative: x along the slide, z the face normal).
     power_source_prior = {"free": "structural", "push": "structural", "flip": "dissipative"}
     force_band_n = (8.0, 25.0)
+    #: The expert's contact phase runs on the controller's defaults (5000 N/m, 300 N*m/rad, 50 N /
+    #: 30 N*m, 5 cm/s on force axes), and so does the deployment: the push needs < 10 N, the flip
+    #: 10-18 N, and anything near 45 N slides the 9 kg object (``d``), so 50 N clips the motion
+    #: wrench just above the force that already spoils the task.
+    contact_limits = ContactLimits()
     shape = "box"  # the built object's shape (set by build())
     #: Overrides on top of :meth:`sample` (nominal box 0.12 x 0.08 x 0.05 m, 0.4-0.6 kg, contact
     #: stiffness 2.5e4-4e4 N/m, reddish); the cylinder's diameter follows the drawn box height

@@ -78,7 +78,7 @@ import numpy as np
 from fp_adapter.spatial import axis_angle_to_matrix, matrix_to_quat
 from sims.base import Backend, ObjectSpec
 from sims.robot import SCRAPER
-from sims.tasks.base import GTFrame, Task, table_spec
+from sims.tasks.base import ContactLimits, GTFrame, Task, table_spec
 
 __all__ = ["Scrape", "ScrapeEasy", "ScrapeHard", "GlueModel", "SurfaceFrame", "surface_frame",
            "blade_coverage", "cell_widths", "BLADE_HALF_WIDTH"]
@@ -425,6 +425,9 @@ class ScrapeEasy(Scrape):
     hard = False
     force_band_n = (5.0, 20.0)
     threshold_range = (2.0, 3.0)
+    #: The controller's defaults, as the expert commands them: 9-16 N of normal force against a
+    #: 50 N max contact wrench (fault at 75 N), 5 cm/s cap on the force axes.
+    contact_limits = ContactLimits()
 
 
 class ScrapeHard(Scrape):
@@ -434,3 +437,8 @@ class ScrapeHard(Scrape):
     hard = True
     force_band_n = (35.0, 50.0)
     threshold_range = (33.0, 37.0)
+    #: The glue needs 33-37 N held, the band is 35-50 N: with the default 50 N the fault
+    #: threshold (75 N) sits one wobble above the band, so the translational axes allow 80 N
+    #: (fault at 120 N), as the expert commands (it reads these limits); default impedance and
+    #: speed cap.
+    contact_limits = ContactLimits(max_contact_wrench=(80.0, 80.0, 80.0, 30.0, 30.0, 30.0))
