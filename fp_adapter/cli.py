@@ -17,6 +17,9 @@ from fp_adapter import __version__
 
 BACKENDS = click.Choice(["pybullet", "sapien"])
 METHODS = ("global", "global+scheduler", "force-policy")  # fp_adapter.rollout.METHODS
+TARGETS = click.Choice(["commanded", "measured"])  # fp_adapter.local_dataset.TARGETS
+TARGETS_HELP = ("Learn the motion targets from the demonstrations' commanded poses (their "
+                "command stream; an episode without one is an error) or their measured TCP poses.")
 
 
 class PluginCommandsGroup(click.Group):
@@ -325,6 +328,8 @@ def inspect_cmd(directory: str, verify: bool, clean: bool, stale_after_s: float,
                    f"decoded: {verdict}")
         if failed:
             sys.exit(2)  # like doctor: the exit status is the verdict
+    for old in rep["without_command_stream"]:
+        click.echo(f"note: {old['file']}: {old['note']}")
 
 
 @cli.command("plot")
@@ -499,23 +504,25 @@ def wrap_cmd(file: str | None, policy_name: str | None, task: str, backend: str,
 @click.option("--val-fraction", type=click.FloatRange(0.0, 0.5), default=0.1, show_default=True,
               help="Fraction of episodes held out for the validation loss.")
 @click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--targets", type=TARGETS, default="commanded", show_default=True, help=TARGETS_HELP)
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON summary object.")
 def train_global_cmd(demos: str, out: str, epochs: int, batch_size: int, lr: float, horizon: int,
                      action_dt: float, image_size: int, threads: int, val_fraction: float,
-                     seed: int, as_json: bool) -> None:
+                     seed: int, targets: str, as_json: bool) -> None:
     """Train the reference vision-only global policy on the demonstrations in DEMOS.
 
     Global camera image + TCP pose -> a chunk of HORIZON absolute TCP poses ACTION_DT s apart
     (position control only); its penultimate feature is the global feature phi. Run it with
     `fp-adapter wrap plugins/vision_global.py --option checkpoint=OUT`. JSON keys: out,
-    episodes, samples, epochs, train_loss, val_loss, wall_s, loss_png.
+    episodes, samples, epochs, train_loss, val_loss, wall_s, loss_png, params, targets.
     """
     from fp_adapter.vision_policy import TrainSettings, train_vision_policy
 
     _check_output_dir(out)
     rep = train_vision_policy(demos, out, TrainSettings(
         epochs=epochs, batch_size=batch_size, lr=lr, horizon=horizon, action_dt=action_dt,
-        image_size=image_size, threads=threads, val_fraction=val_fraction, seed=seed),
+        image_size=image_size, threads=threads, val_fraction=val_fraction, seed=seed,
+        targets=targets),
         progress=not as_json)
     _emit(rep, as_json)
 
@@ -615,10 +622,12 @@ def plot_frames_cmd(directory: str, index: int, out: str, method: str) -> None:
                    "on every global frame of the demos). Default: the adapter's derived phi.")
 @click.option("--global-option", "global_options", multiple=True, metavar="KEY=VALUE",
               help="Option for the global policy's factory (repeatable), as in `wrap --option`.")
+@click.option("--targets", type=TARGETS, default="commanded", show_default=True, help=TARGETS_HELP)
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object (no progress bar).")
 def train_cmd(directory: str, out_dir: str, epochs: int, batch_size: int, resume: bool,
               label_method: str, val_fraction: float, lr: float, seed: int, threads: int,
-              global_file: str | None, global_options: tuple[str, ...], as_json: bool) -> None:
+              global_file: str | None, global_options: tuple[str, ...], targets: str,
+              as_json: bool) -> None:
     """Train the local force policy on the labelled demonstrations in DIRECTORY.
 
     Episodes are split by episode into training and validation; normalisation statistics come
@@ -656,7 +665,7 @@ def train_cmd(directory: str, out_dir: str, epochs: int, batch_size: int, resume
                                            plugin_path=Path(global_file), seed=seed))
         phi_source = PolicyPhi(adapter, f"{global_file}: {cand.describe()}")
     cfg = TrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, val_fraction=val_fraction,
-                      seed=seed, threads=threads, label_method=label_method)
+                      seed=seed, threads=threads, label_method=label_method, targets=targets)
     res = train(directory, out_dir, cfg, resume=resume, progress=not as_json,
                 phi_source=phi_source)
     if as_json:

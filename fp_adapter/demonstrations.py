@@ -17,7 +17,8 @@ File layout (schema version :data:`SCHEMA_VERSION`; files of every version in
 
     /                         root attributes
         format                "fp_adapter.episode"
-        schema_version        int, in READABLE_SCHEMAS (2 is written; 1 has no checksums)
+        schema_version        int, one of READABLE_SCHEMAS (written: SCHEMA_VERSION; 1 has no
+                              checksums, 1-2 no command stream)
         task, backend         str (copies of meta["task"], meta["backend"])
         seed                  int (copy of meta["seed"])
         success               bool
@@ -58,6 +59,29 @@ File layout (schema version :data:`SCHEMA_VERSION`; files of every version in
     /stage_events             always present, E >= 0 events
         t       (E,)    f8  s, non-decreasing
         name    (E,)    S   stage reached at t ("push", "flip_partial", "flip", ...)
+    /commands                 schema >= 3 (:data:`COMMAND_SCHEMA`): the controller's command
+                              stream, the role of a teleoperator's leader-device command (it
+                              leads the measured TCP while the environment pushes back). One row
+                              per command the controller starts executing (new 50 Hz command, a
+                              fault's hold, a re-sent target after a rejected command), K >= 1,
+                              the first at the first state tick. attrs: source, sampling
+        t            (K,)   f8  s, strictly increasing, inside the state span
+        pose         (K,7)  f8  TCP pose target at t, world, [x, y, z, qw, qx, qy, qz], m
+        twist        (K,6)  f8  feed-forward [v, w] of the target, m/s and rad/s, world axes
+        accel        (K,6)  f8  feed-forward acceleration, m/s^2 and rad/s^2, world axes
+        wrench       (K,6)  f8  reference [f, m], N and N*m, robot on environment, about the
+                                TCP, in force_frame axes (used on force_axes only)
+        force_frame  (K,4)  f8  rotation of the force-control frame in the world, [w, x, y, z]
+        force_axes   (K,6)  u1  1 = force-controlled axis of force_frame, 0 = motion
+        stiffness    (K,6)  f8  Cartesian impedance, N/m x3 and N*m/rad x3, TCP axes
+        damping_ratio (K,6) f8  dimensionless, TCP axes
+        max_contact_wrench (K,6) f8  N x3, N*m x3, force_frame axes
+        max_force_axis_speed (K,2) f8  speed cap on force axes, m/s and rad/s
+        target_hold  (K,)   u1  1: the pose target advances along twist until the next row
+                                (the env's first-order hold between 50 Hz commands), 0: held
+        The command in force at t is row i = max{i: t[i] <= t} (:meth:`CommandStream.at`, its
+        pose target :meth:`CommandStream.pose_at`). Files of schema 1 (and 2) have no
+        /commands; they load with ``Episode.commands = None`` and a note in ``Episode.notes``.
     /labels/<method>          optional, written by :func:`write_labels` (frame recovery, 50 Hz)
         attrs: method, schema_version, written_unix, frame ("tcp" | "world": parent of R,
                required with R / rot6d), plus the caller's provenance (str/int/float/bool)
@@ -113,6 +137,12 @@ from fp_adapter import __version__
 __all__ = [
     "SCHEMA_VERSION",
     "READABLE_SCHEMAS",
+    "COMMAND_SCHEMA",
+    "CommandStream",
+    "require_commands",
+    "require_command_streams",
+    "episodes_without_commands",
+    "no_command_reason",
     "FORMAT_NAME",
     "TASK_MODES",
     "POWER_SOURCES",
@@ -144,8 +174,10 @@ __all__ = [
     "mm_to_depth",
 ]
 
-SCHEMA_VERSION = 2
-READABLE_SCHEMAS = (1, 2)  # 1: no checksums (no Fletcher-32 filters, no rgb_crc32 / depth_crc32)
+SCHEMA_VERSION = 3
+# 1: no checksums (no Fletcher-32 filters, no rgb_crc32 / depth_crc32); 1-2: no /commands stream
+READABLE_SCHEMAS = (1, 2, 3)
+COMMAND_SCHEMA = 3  # first schema with the /commands stream; earlier files load without it
 FORMAT_NAME = "fp_adapter.episode"
 EPISODE_SUFFIX = ".h5"
 TASK_MODES = ("free", "surface", "insertion", "rotation")
@@ -582,6 +614,8 @@ class EpisodeWriter:
         self._cams: dict[str, _CameraBuffer] = {}
         self._stage_t: list[float] = []
         self._stage_name: list[str] = []
+        self._cmd = np.empty((256, _COMMAND_WIDTH))
+        self._n_cmd = 0
         self._open = True
 
     # -- recording (cheap) -----------------------------------------------------------------
@@ -648,6 +682,26 @@ class EpisodeWriter:
             raise ValueError(f"{self.path}: add_stage: name must be a non-empty str")
         self._stage_t.append(float(t))
         self._stage_name.append(name)
+
+    def add_command(self, t: float, cmd: Any, pose: Any = None, target_hold: bool = True) -> None:
+        """Record that the controller starts executing ``cmd`` (a ``MotionForceCommand``-like
+        object: pose, twist, accel, wrench, force_frame, force_axes, stiffness, damping_ratio,
+        max_contact_wrench, max_force_axis_speed) at tick time ``t`` (s). ``pose`` (7,) is the
+        controller's pose target at ``t`` when it differs from ``cmd.pose`` (a target already
+        advanced along the twist); ``target_hold``: whether the target advances along
+        ``cmd.twist`` until the next row (the env's first-order hold). Call it once per change;
+        shapes are checked here, values and time order at :meth:`finish`."""
+        if not self._open:
+            raise RuntimeError(f"{self.path}: writer already finished or aborted")
+        try:
+            row = _command_row(t, cmd, pose, target_hold)
+        except ValueError as exc:
+            raise ValueError(f"{self.path}: {exc}") from None
+        i = self._n_cmd
+        if i == len(self._cmd):
+            self._cmd = np.concatenate([self._cmd, np.empty_like(self._cmd)])
+        self._cmd[i] = row
+        self._n_cmd = i + 1
 
     def add_image(self, camera: str, t: float, rgb: np.ndarray, depth: np.ndarray | None,
                   K: np.ndarray, pose: np.ndarray, renderer: str) -> None:
@@ -733,7 +787,7 @@ class EpisodeWriter:
                 if not isinstance(v, (bool, int, float)):
                     raise ValueError(f"{self.path}: stages[{k!r}] must be a number, got {v!r}")
                 stages_plain[k] = float(v)
-            data = self._arrays()
+            data = {**self._arrays(), "schema": SCHEMA_VERSION}
             try:
                 _validate_episode_arrays(data)
             except _FieldError as e:
@@ -782,6 +836,7 @@ class EpisodeWriter:
     def _release(self) -> None:
         self._state = np.empty((0, _STATE_WIDTH))
         self._gt = np.empty((0, 13))
+        self._cmd = np.empty((0, _COMMAND_WIDTH))
         self._cams = {}
 
     def _arrays(self) -> dict[str, Any]:
@@ -814,7 +869,8 @@ class EpisodeWriter:
         events = {"t": np.array([self._stage_t[i] for i in order], dtype=np.float64),
                   "name": _to_bytes_array([self._stage_name[i] for i in order],
                                           "stage_events/name")}
-        return {"state": state, "cameras": cams, "gt_frames": gt, "stage_events": events}
+        return {"state": state, "cameras": cams, "gt_frames": gt, "stage_events": events,
+                "commands": _command_arrays(self._cmd[: self._n_cmd]) if self._n_cmd else None}
 
     def __enter__(self) -> EpisodeWriter:
         return self
@@ -910,6 +966,8 @@ def _validate_episode_arrays(d: Mapping[str, Any]) -> None:
     if d["gt_frames"] is not None:
         _validate_gt(d["gt_frames"])
     _validate_events(d["stage_events"])
+    if d["schema"] >= COMMAND_SCHEMA:
+        _validate_commands(d["commands"], d["state"]["t"])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -971,6 +1029,7 @@ def _write_episode_arrays(f: h5py.File, d: Mapping[str, Any], w: EpisodeWriter) 
     eg = f.create_group("stage_events")
     _dataset(eg, "t", d["stage_events"]["t"], {"unit": "s", "time_base": "episode start"})
     _dataset(eg, "name", d["stage_events"]["name"])
+    _write_commands(f, d["commands"])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1131,7 +1190,9 @@ class ImageSequence:
 @dataclass
 class Episode:
     """A validated episode. ``meta`` is the writer's meta (task, backend, seed, parameters, ...);
-    ``stage_events`` is ``[(t, name), ...]``; images decode lazily via :meth:`images`."""
+    ``stage_events`` is ``[(t, name), ...]``; images decode lazily via :meth:`images`;
+    ``commands`` is the controller's command stream (None in files of a schema before
+    :data:`COMMAND_SCHEMA`, which then carry a note in ``notes`` saying so)."""
 
     path: Path
     meta: dict[str, Any]
@@ -1144,6 +1205,8 @@ class Episode:
     stage_events: list[tuple[float, str]]
     labels: dict[str, Labels]
     created_unix: float
+    commands: CommandStream | None = None
+    notes: list[str] = field(default_factory=list)
 
     @property
     def task(self) -> str:
@@ -1225,7 +1288,7 @@ def _load_root(f: h5py.File) -> tuple[dict[str, Any], bool, dict[str, float], fl
     _need(ver <= SCHEMA_VERSION, "/@schema_version",
           f"{ver} is newer than this fp_adapter's {SCHEMA_VERSION}; upgrade fp_adapter")
     _need(ver in READABLE_SCHEMAS, "/@schema_version",
-          f"{ver} is older than {min(READABLE_SCHEMAS)} and no migration exists")
+          f"{ver} is older than the readable schemas {READABLE_SCHEMAS} and no migration exists")
     success = _attr(f, "success", "/", (bool,))
     try:
         meta = json.loads(_attr(f, "meta_json", "/", (str,)))
@@ -1302,7 +1365,7 @@ def load_episode(path: str | os.PathLike, skip_labels: Collection[str] = ()) -> 
     with _open(path) as f:
         try:
             meta, success, stages, created, ver = _load_root(f)
-            d = _load_arrays(f, ver)
+            d = {**_load_arrays(f, ver), "schema": ver, "commands": _load_commands(f, ver)}
             _validate_episode_arrays(d)
             labels = {}
             if "labels" in f:
@@ -1326,7 +1389,9 @@ def load_episode(path: str | os.PathLike, skip_labels: Collection[str] = ()) -> 
             gt["t"], gt["origin"], gt["R"], _decode_strings(gt["kind"])),
         stage_events=list(zip(ev["t"].tolist(), _decode_strings(ev["name"]).tolist(),
                               strict=True)),
-        labels=labels, created_unix=created)
+        labels=labels, created_unix=created,
+        commands=None if d["commands"] is None else _command_stream(d["commands"]),
+        notes=[] if ver >= COMMAND_SCHEMA else [no_command_reason(ver)])
 
 
 def _natural_key(p: Path) -> list:
@@ -1348,6 +1413,251 @@ def list_temp_files(directory: str | os.PathLike) -> list[Path]:
     """Leftover temp files of interrupted writes in ``directory`` (safe to delete when no writer
     is running)."""
     return sorted(p for p in Path(directory).iterdir() if _TEMP_RE.match(p.name))
+
+
+# ---------------------------------------------------------------------------------------------
+# Command stream (schema >= 3): what the controller was told to do, next to what it measured
+# ---------------------------------------------------------------------------------------------
+# Column slices of the writer's command buffer, each field's per-row shape and stored dtype.
+_COMMAND_FIELDS: dict[str, tuple[int, int]] = {
+    "t": (0, 1), "pose": (1, 8), "twist": (8, 14), "accel": (14, 20), "wrench": (20, 26),
+    "force_frame": (26, 30), "force_axes": (30, 36), "stiffness": (36, 42),
+    "damping_ratio": (42, 48), "max_contact_wrench": (48, 54), "max_force_axis_speed": (54, 56),
+    "target_hold": (56, 57),
+}
+_COMMAND_WIDTH = 57
+_COMMAND_SHAPES: dict[str, tuple[int, ...]] = {
+    k: (() if b - a == 1 else (b - a,)) for k, (a, b) in _COMMAND_FIELDS.items()}
+_COMMAND_FLAGS = ("force_axes", "target_hold")  # stored as uint8 0 / 1
+_COMMAND_ATTRS: dict[str, dict[str, str]] = {
+    "t": {"unit": "s", "time_base": "episode start",
+          "meaning": "first 1 kHz tick that executed the row; in force until the next row"},
+    "pose": {"unit": "m", "layout": "x,y,z,qw,qx,qy,qz", "frame": "world", "quaternion": "wxyz",
+             "meaning": "TCP pose target at t"},
+    "twist": {"unit": "m/s,rad/s", "layout": "vx,vy,vz,wx,wy,wz", "frame": "world",
+              "point": "tcp", "meaning": "feed-forward twist of the target"},
+    "accel": {"unit": "m/s^2,rad/s^2", "layout": "ax,ay,az,alx,aly,alz", "frame": "world",
+              "point": "tcp", "meaning": "feed-forward acceleration of the target"},
+    "wrench": {"unit": "N,N*m", "layout": "fx,fy,fz,mx,my,mz", "frame": "force_frame",
+               "point": "tcp", "sign": "robot_on_environment",
+               "meaning": "reference wrench; used on force_axes only"},
+    "force_frame": {"layout": "qw,qx,qy,qz", "frame": "world", "quaternion": "wxyz",
+                    "meaning": "rotation of the force-control frame; origin at the TCP"},
+    "force_axes": {"layout": "x,y,z,rx,ry,rz", "frame": "force_frame",
+                   "meaning": "1 force control, 0 motion control"},
+    "stiffness": {"unit": "N/m,N*m/rad", "layout": "x,y,z,rx,ry,rz", "frame": "tcp"},
+    "damping_ratio": {"unit": "1", "layout": "x,y,z,rx,ry,rz", "frame": "tcp"},
+    "max_contact_wrench": {"unit": "N,N*m", "layout": "fx,fy,fz,mx,my,mz",
+                           "frame": "force_frame"},
+    "max_force_axis_speed": {"unit": "m/s,rad/s", "layout": "linear,angular",
+                             "meaning": "speed cap on force axes"},
+    "target_hold": {"meaning": "1: the pose target advances along twist until the next row "
+                               "(first-order hold), 0: it stays at pose"},
+}
+COMMAND_GROUP_ATTRS = {"source": "controller",
+                       "sampling": "on change: a row per command the controller starts executing"}
+
+
+def _command_row(t: float, cmd: Any, pose: Any, target_hold: bool) -> np.ndarray:
+    """One buffer row from a ``MotionForceCommand``-like ``cmd`` (``pose`` overrides its pose);
+    raises ``ValueError`` naming the field with the wrong shape or a non-numeric value."""
+    values: dict[str, Any] = {"t": t, "target_hold": target_hold}
+    for k in _COMMAND_FIELDS:
+        if k not in values:
+            if not hasattr(cmd, k):
+                raise ValueError(f"add_command: the command has no field {k!r} (expected a "
+                                 f"MotionForceCommand, got {type(cmd).__name__})")
+            values[k] = getattr(cmd, k)
+    if pose is not None:
+        values["pose"] = pose
+    row = np.empty(_COMMAND_WIDTH)
+    for k, (a, b) in _COMMAND_FIELDS.items():
+        try:
+            v = np.asarray(values[k], dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ValueError(f"add_command: {k} is not numeric ({values[k]!r})") from None
+        if v.shape != _COMMAND_SHAPES[k]:
+            raise ValueError(f"add_command: {k} has shape {v.shape}, expected "
+                             f"{_COMMAND_SHAPES[k]}")
+        row[a:b] = v.reshape(-1)
+    return row
+
+
+def _command_arrays(buf: np.ndarray) -> dict[str, np.ndarray]:
+    """Buffer rows -> the stored arrays (flags as uint8)."""
+    out = {}
+    for k, (a, b) in _COMMAND_FIELDS.items():
+        col = np.ascontiguousarray(buf[:, a:b]).reshape((len(buf), *_COMMAND_SHAPES[k]))
+        out[k] = col.astype(np.uint8) if k in _COMMAND_FLAGS else col
+    return out
+
+
+def _validate_commands(c: Mapping[str, np.ndarray] | None, state_t: np.ndarray) -> None:
+    """The command stream: at least one row, the first at or before the first state sample (so
+    a command is in force at every state time), times strictly increasing inside the state
+    span, finite values, unit quaternions, 0 / 1 flags, gains and limits in range."""
+    _need(c is not None, "commands", f"missing group (required from schema {COMMAND_SCHEMA}: "
+                                     "the command stream the controller executed)")
+    t = c["t"]
+    _check_array(t, "commands/t", "f8", ())
+    _need(len(t) >= 1, "commands/t", "no rows: record at least the first command")
+    _check_time(t, "commands/t")
+    tol = 1e-6
+    _need(t[0] <= state_t[0] + tol, "commands/t",
+          f"first row at {t[0]:.6f} s, after the first state sample ({state_t[0]:.6f} s): no "
+          "command is known in force there")
+    _need(t[-1] <= state_t[-1] + tol, "commands/t",
+          f"last row at {t[-1]:.6f} s, after the state stream ends ({state_t[-1]:.6f} s)")
+    for k in _COMMAND_FIELDS:
+        if k == "t":
+            continue
+        fld = f"commands/{k}"
+        _check_array(c[k], fld, "u1" if k in _COMMAND_FLAGS else "f8", _COMMAND_SHAPES[k],
+                     len(t))
+        if k in _COMMAND_FLAGS:
+            _need(bool(np.isin(c[k], (0, 1)).all()), fld, "values must be 0 or 1")
+        else:
+            _check_finite(c[k], fld, t)
+    _check_quats(c["pose"], "commands/pose")
+    _check_quats(np.concatenate([np.zeros((len(t), 3)), c["force_frame"]], axis=1),
+                 "commands/force_frame")
+    for k, lo, strict in (("stiffness", 0.0, False), ("damping_ratio", 0.0, False),
+                          ("max_contact_wrench", 0.0, True), ("max_force_axis_speed", 0.0, True)):
+        bad = c[k] <= lo if strict else c[k] < lo
+        if bad.any():
+            i = int(np.argmax(bad.reshape(len(t), -1).any(axis=1)))
+            raise _FieldError(f"commands/{k}", f"row {i} (t = {t[i]:.6f} s) has "
+                                               f"{c[k][i].tolist()}; values must be "
+                                               f"{'>' if strict else '>='} {lo}")
+
+
+def _write_commands(f: h5py.File, c: Mapping[str, np.ndarray]) -> None:
+    g = f.create_group("commands")
+    for k, v in COMMAND_GROUP_ATTRS.items():
+        g.attrs[k] = v
+    for k in _COMMAND_FIELDS:
+        _dataset(g, k, c[k], _COMMAND_ATTRS[k])
+
+
+def _load_commands(f: h5py.File, schema: int) -> dict[str, np.ndarray] | None:
+    """The ``/commands`` arrays, or None for a file of a schema before :data:`COMMAND_SCHEMA`."""
+    if schema < COMMAND_SCHEMA:
+        return None
+    _need("commands" in f, "commands", f"missing group (required from schema {COMMAND_SCHEMA}; "
+                                       f"this file says schema {schema})")
+    g = _group(f, "commands", "commands")
+    return {k: _read(g, k, f"commands/{k}", _COMMAND_ATTRS[k]) for k in _COMMAND_FIELDS}
+
+
+@dataclass
+class CommandStream:
+    """The controller's command stream (module docstring, ``/commands``): row ``i`` is the
+    atomic ``MotionForceCommand`` the controller executed from ``t[i]`` (s) until ``t[i + 1]``.
+    Arrays as stored; ``force_axes`` (K, 6) and ``target_hold`` (K,) as bools."""
+
+    t: np.ndarray
+    pose: np.ndarray
+    twist: np.ndarray
+    accel: np.ndarray
+    wrench: np.ndarray
+    force_frame: np.ndarray
+    force_axes: np.ndarray
+    stiffness: np.ndarray
+    damping_ratio: np.ndarray
+    max_contact_wrench: np.ndarray
+    max_force_axis_speed: np.ndarray
+    target_hold: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.t.shape[0])
+
+    def index_at(self, t: Any) -> np.ndarray:
+        """Row in force at each time ``t`` (s): the latest row with ``t[i] <= t`` (1 ns slack).
+        ``ValueError`` for a time before the first row (no command was in force yet)."""
+        q = np.atleast_1d(np.asarray(t, dtype=np.float64))
+        idx = np.searchsorted(self.t, q + 1e-9, side="right") - 1
+        if (idx < 0).any():
+            bad = float(q[int(np.argmax(idx < 0))])
+            raise ValueError(f"command stream: t = {bad} s is before its first row at "
+                             f"{float(self.t[0])} s")
+        return idx
+
+    def pose_at(self, t: Any) -> np.ndarray:
+        """(N, 7) TCP pose target ``[x, y, z, qw, qx, qy, qz]`` (world, m) in force at each time
+        ``t`` (s): the row's pose, advanced along its twist for ``t - t[i]`` where
+        ``target_hold`` is set (``p + v dt``, ``exp(w dt) R``: the first-order hold of
+        ``sims.env``, exact at the 1 kHz ticks), the row's pose where it is not."""
+        from fp_adapter.action_chunk import matrices_to_quats, quats_to_matrices, rotvecs_to_matrices
+
+        q = np.atleast_1d(np.asarray(t, dtype=np.float64))
+        i = self.index_at(q)
+        dt = np.where(self.target_hold[i], q - self.t[i], 0.0)[:, None]
+        tw = self.twist[i]
+        p = self.pose[i, :3] + tw[:, :3] * dt
+        R = rotvecs_to_matrices(tw[:, 3:] * dt) @ quats_to_matrices(self.pose[i, 3:])
+        quat = matrices_to_quats(R)
+        flip = (quat * self.pose[i, 3:]).sum(axis=1) < 0  # keep the row's hemisphere
+        quat[flip] *= -1.0
+        return np.concatenate([p, quat], axis=1)
+
+    def at(self, t: float) -> dict[str, Any]:
+        """The command in force at time ``t`` (s) as a dict of its fields (units and frames:
+        module docstring), ``pose`` being the target at ``t`` (:meth:`pose_at`) and ``t_row``
+        the time its row started."""
+        i = int(self.index_at(t)[0])
+        out: dict[str, Any] = {k: getattr(self, k)[i].copy() for k in _COMMAND_FIELDS
+                               if k not in ("t", "pose")}
+        out["force_axes"] = tuple(bool(a) for a in self.force_axes[i])
+        out["target_hold"] = bool(self.target_hold[i])
+        out["pose"] = self.pose_at(t)[0]
+        out["t_row"] = float(self.t[i])
+        return out
+
+
+def _command_stream(c: Mapping[str, np.ndarray]) -> CommandStream:
+    return CommandStream(**{k: (c[k].astype(bool) if k in _COMMAND_FLAGS else c[k])
+                            for k in _COMMAND_FIELDS})
+
+
+def no_command_reason(schema: int) -> str:
+    """Why a file of ``schema`` has no commanded targets, and what to do (the note such an
+    episode carries, and the error commanded targets raise on it)."""
+    return (f"schema {schema} has no command stream (recorded from schema {COMMAND_SCHEMA} on): "
+            "commanded targets are unavailable; learn from measured poses (--targets measured) "
+            "or recollect the demonstrations")
+
+
+def require_commands(ep: Episode) -> CommandStream:
+    """``ep.commands``, or :class:`DemoFormatError` (field ``commands``) saying to use measured
+    targets or recollect when the episode predates the command stream."""
+    if ep.commands is None:
+        raise DemoFormatError(ep.path, "commands", no_command_reason(ep.schema_version))
+    return ep.commands
+
+
+def episodes_without_commands(paths: Sequence[str | os.PathLike]) -> dict[Path, int]:
+    """``{file: schema}`` of the files among ``paths`` whose schema predates the command stream
+    (reads the root attribute only; the full validation happens on load)."""
+    out = {}
+    for p in map(Path, paths):
+        with _open(p) as f:
+            try:
+                ver = _attr(f, "schema_version", "/", (int,))
+            except _FieldError as e:
+                raise DemoFormatError(p, e.field, e.reason) from None
+        if ver < COMMAND_SCHEMA:
+            out[p] = int(ver)
+    return out
+
+
+def require_command_streams(paths: Sequence[str | os.PathLike]) -> None:
+    """``ValueError`` naming the files without a command stream (the error of commanded targets
+    on old demonstrations, raised before any loading); nothing when every file has one."""
+    old = episodes_without_commands(paths)
+    if old:
+        first, ver = next(iter(old.items()))
+        raise ValueError(f"{len(old)} of {len(paths)} episode(s) have no command stream, "
+                         f"e.g. {first}: {no_command_reason(ver)}")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1544,6 +1854,8 @@ def _stream_times(ep: Episode) -> dict[str, np.ndarray]:
     if ep.gt_frames is not None:
         streams["gt_frames"] = ep.gt_frames.t
     streams.update({f"labels/{m}": lab.t for m, lab in ep.labels.items()})
+    if ep.commands is not None:
+        streams["commands"] = ep.commands.t
     return streams
 
 
@@ -1586,9 +1898,11 @@ def inspect_dir(directory: str | os.PathLike) -> dict[str, Any]:
     and ``samples`` min/median/max, ``max_gap_s``, ``count`` of episodes having it),
     ``parameters`` (numeric: min/max; others: distinct values), ``stages`` (mean value per stage),
     ``invalid`` ([{file, error}]; an invalid file never stops the scan), ``temp_files``,
-    ``schema_versions`` (counts) and ``duplicate_seeds`` ([{task, seed, files}]: valid episodes
+    ``schema_versions`` (counts), ``duplicate_seeds`` ([{task, seed, files}]: valid episodes
     of one task recorded with the same layout seed, i.e. the same demonstration twice, which
-    could land in both the training and the validation split).
+    could land in both the training and the validation split) and ``without_command_stream``
+    ([{file, note}]: episodes of a schema before the command stream). The ``commands`` stream's
+    rate is the rate of command changes, not a sampling rate.
     """
     files = list_episodes(directory)
     eps: list[Episode] = []
@@ -1624,6 +1938,8 @@ def inspect_dir(directory: str | os.PathLike) -> dict[str, Any]:
         "schema_versions": {str(v): sum(ep.schema_version == v for ep in eps)
                             for v in sorted({ep.schema_version for ep in eps})},
         "duplicate_seeds": duplicate_seeds(eps),
+        "without_command_stream": [{"file": ep.path.name, "note": note}
+                                   for ep in eps for note in ep.notes],
     }
 
 

@@ -500,6 +500,16 @@ class HybridForcePositionController:
         """Current slew-limited reference on force axes, in force-frame axes (N, N*m)."""
         return self._Z[6:12] * self._P[72:78]
 
+    @property
+    def pose_target(self) -> np.ndarray:
+        """The pose target being executed, ``[x, y, z, qw, qx, qy, qz]`` (world, m): the installed
+        command's pose, advanced by :meth:`advance_target` since; NaN before any command."""
+        from fp_adapter.spatial import matrix_to_quat
+
+        if self.cmd is None:
+            return np.full(7, np.nan)
+        return np.concatenate([self._P[0:3], matrix_to_quat(self._P[3:12].reshape(3, 3))])
+
     def set_command(self, cmd: MotionForceCommand) -> None:
         """Accept ``cmd`` atomically, or raise (:class:`CommandRejected`, :class:`ControllerFault`)
         and keep executing the previous one."""

@@ -7,7 +7,9 @@ Layout (every file written atomically: a hidden temp file in the same directory,
         config.json          format, version, fp_adapter_version, ``model`` (the
                              :class:`~fp_adapter.local_policy.LocalPolicyConfig`: fully describes
                              the network), ``features`` (proprioception layout, dt, camera, label
-                             method), ``phi`` (where phi comes from, its size), ``training``
+                             method, action_targets: "commanded" | "measured"; absent in
+                             checkpoints from before the command stream), ``phi`` (where phi
+                             comes from, its size), ``training``
                              (the run's settings and provenance), ``weights_sha256`` (of the
                              weights file) and ``checkpoint_sha256`` (:func:`checkpoint_digest`:
                              the canonical JSON of everything else in config.json together with
@@ -305,25 +307,28 @@ def check_layout(path: str | os.PathLike, layout: dict[str, tuple[tuple[int, ...
             raise CheckpointError(path, k, f"dtype {dtype}, expected {ref.dtype}")
 
 
-def _features(camera: str, label_method: str) -> dict[str, Any]:
+def _features(camera: str, label_method: str, action_targets: str) -> dict[str, Any]:
     return {"proprio": list(PROPRIO_FEATURES), "dt": DT, "camera": camera,
-            "label_method": label_method,
+            "label_method": label_method, "action_targets": action_targets,
             "frames": "proprio, actions and the frame relative to the TCP at the observation; "
                       "wrench and mask in interaction-frame axes"}
 
 
 def save_checkpoint(directory: str | os.PathLike, net: LocalPolicyNet, phi: dict[str, Any],
                     training: dict[str, Any], camera: str = "wrist",
-                    label_method: str = "adaptive") -> Path:
+                    label_method: str = "adaptive", action_targets: str = "commanded") -> Path:
     """Write ``model.safetensors`` then ``config.json`` (with ``weights_sha256`` and
-    ``checkpoint_sha256``) into ``directory`` (created)."""
+    ``checkpoint_sha256``) into ``directory`` (created); ``action_targets``: whether the action
+    chunks were learned from the demonstrations' ``"commanded"`` or ``"measured"`` poses
+    (``features.action_targets``)."""
     d = Path(directory)
     d.mkdir(parents=True, exist_ok=True)
     data = tensors_to_bytes(net.state_dict(), {"format": CHECKPOINT_FORMAT})
     atomic_write(d / WEIGHTS_FILE, data)
     cfg = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION,
            "fp_adapter_version": __version__, "model": net.cfg.to_dict(),
-           "features": _features(camera, label_method), "phi": dict(phi), "training": training,
+           "features": _features(camera, label_method, action_targets), "phi": dict(phi),
+           "training": training,
            "weights_sha256": hashlib.sha256(data).hexdigest()}
     cfg = json.loads(json.dumps(cfg))  # exactly what a reader will see (tuples become lists)
     cfg[HASH_FIELD] = checkpoint_digest(cfg, data)

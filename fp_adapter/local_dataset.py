@@ -14,9 +14,13 @@ Every quantity here has one definition shared by training and deployment
   :data:`PROPRIO_FEATURES`:
   ``R_t^T (p_k - p_t)`` (m), ``rot6d(R_t^T R_k)``, ``R_t^T f_k`` (N), ``R_t^T m_k`` (N*m) and the
   world's up axis in TCP(k) axes ``R_k^T e_z`` (the gravity cue a wrist-held frame needs).
-* **Action chunk** (T_a steps): TCP poses at ``t + j dt``, ``j = 1..T_a``, relative to the TCP at
-  ``t``: ``R_t^T (p_j - p_t)`` (m) and ``rot6d(R_t^T R_j)``, 9 per step. ``rot6d(R)`` is
-  ``[R[:, 0], R[:, 1]]`` (the first two columns, as in the labels).
+* **Action chunk** (T_a steps): target poses at ``t + j dt``, ``j = 1..T_a``, relative to the
+  measured TCP at ``t``: ``R_t^T (p_j - p_t)`` (m) and ``rot6d(R_t^T R_j)``, 9 per step.
+  ``rot6d(R)`` is ``[R[:, 0], R[:, 1]]`` (the first two columns, as in the labels). The targets
+  (:data:`TARGETS`, :func:`target_stream`) are the **commanded** pose targets of the episode's
+  command stream by default (what the operator's leader device commanded: it leads the TCP
+  while the environment pushes back, so a chunk learned from it builds the contact force the
+  demonstration built), or the **measured** TCP poses (the option that shows the difference).
 * **Targets** from the labels: the interaction frame relative to the TCP at ``t`` (labels with
   ``frame = "world"`` are re-expressed), the mask (IF axes), the reference wrench (IF axes, NaN
   where the mask is 0) and whether the frame is defined (mode not ``free``).
@@ -53,6 +57,7 @@ from fp_adapter.demonstrations import (
     list_episodes,
     load_episode,
     load_labels,
+    require_commands,
 )
 
 __all__ = [
@@ -67,6 +72,8 @@ __all__ = [
     "relative_pose9",
     "proprio_features",
     "action_targets",
+    "TARGETS",
+    "target_stream",
     "PhiSource",
     "DerivedPhi",
     "PolicyPhi",
@@ -81,6 +88,7 @@ __all__ = [
 ]
 
 DT = 0.02  # s: the local policy's step (50 Hz)
+TARGETS = ("commanded", "measured")  # where the action chunk's poses come from
 PROPRIO_FEATURES = (
     "dp_x", "dp_y", "dp_z",  # m, TCP(t) axes
     "r6_0", "r6_1", "r6_2", "r6_3", "r6_4", "r6_5",  # rot6d of R_t^T R_k
@@ -172,14 +180,29 @@ def proprio_features(stream: PoseStream, t: np.ndarray, history: int,
 
 
 def action_targets(stream: PoseStream, t: np.ndarray, horizon: int,
-                   dt: float = DT) -> np.ndarray:
-    """(B, T_a, 9) float32 relative TCP poses at ``t + j dt``, ``j = 1..T_a`` (held at the end of
-    the stream), relative to the TCP at each ``t`` (B,) s."""
+                   dt: float = DT, targets: PoseStream | None = None) -> np.ndarray:
+    """(B, T_a, 9) float32 poses of ``targets`` (default: ``stream`` itself) at ``t + j dt``,
+    ``j = 1..T_a`` (held at the end of the stream), relative to the TCP of ``stream`` at each
+    ``t`` (B,) s."""
     t = np.asarray(t, dtype=float)
+    tgt = stream if targets is None else targets
     i0 = hold_index(stream.t, t)
-    ij = hold_index(stream.t, t[:, None] + dt * np.arange(1, horizon + 1)[None, :])
-    return relative_pose9(stream.p[i0], stream.R[i0], stream.p[ij],
-                          stream.R[ij]).astype(np.float32)
+    ij = hold_index(tgt.t, t[:, None] + dt * np.arange(1, horizon + 1)[None, :])
+    return relative_pose9(stream.p[i0], stream.R[i0], tgt.p[ij], tgt.R[ij]).astype(np.float32)
+
+
+def target_stream(ep: Episode, targets: str) -> PoseStream:
+    """The poses an action chunk is learned from, at the episode's state times: ``"commanded"``
+    the command stream's pose target in force at each tick
+    (:meth:`~fp_adapter.demonstrations.CommandStream.pose_at`; a
+    :class:`~fp_adapter.demonstrations.DemoFormatError` for an episode without one, saying to
+    use measured targets or recollect), ``"measured"`` the recorded TCP poses."""
+    s = ep.state
+    if targets == "measured":
+        return PoseStream.from_pose7(s.t, s.tcp_pose)
+    if targets == "commanded":
+        return PoseStream.from_pose7(s.t, require_commands(ep).pose_at(s.t))
+    raise ValueError(f"targets must be one of {TARGETS}, got {targets!r}")
 
 
 def prepare_image(rgb: np.ndarray, size: int) -> np.ndarray:
@@ -372,15 +395,18 @@ def _label_frames(labels: Labels, path: Path, R_tcp: np.ndarray) -> np.ndarray:
 
 def load_episode_samples(path: str | os.PathLike, method: str, image_size: int, history: int,
                          horizon: int, phi_source: PhiSource, camera: str = "wrist",
-                         dt: float = DT) -> EpisodeSamples:
-    """Cut one labelled episode into samples (module docstring). Raises :class:`DemoFormatError`
-    (a ``ValueError`` naming the file and field) without ``method`` labels or a needed field."""
+                         dt: float = DT, targets: str = "commanded") -> EpisodeSamples:
+    """Cut one labelled episode into samples (module docstring; ``targets``: one of
+    :data:`TARGETS`). Raises :class:`DemoFormatError` (a ``ValueError`` naming the file and
+    field) without ``method`` labels, a needed field or, for commanded targets, a command
+    stream."""
     path = Path(path)
     ep = load_episode(path)
     if method not in ep.labels:
         raise DemoFormatError(path, f"labels/{method}", "missing: label the demonstrations "
                                                         "first (fp_adapter.labelling.label_dir)")
     labels = load_labels(path, method)
+    goal = target_stream(ep, targets)
     t = _label_array(labels, "t", path)
     cam = ep.images(camera)
     if len(cam) == 0:
@@ -406,7 +432,7 @@ def load_episode_samples(path: str | os.PathLike, method: str, image_size: int, 
     return EpisodeSamples(
         path=path, t=t, image_index=hold_index(cam.t, t), images=images,
         proprio=proprio_features(stream, t, history, dt),
-        actions=action_targets(stream, t, horizon, dt),
+        actions=action_targets(stream, t, horizon, dt, goal),
         frame_R=frame_R[keep].astype(np.float32), frame_valid=valid[keep], mask=mask[keep],
         wrench=wrench[keep], phi_t=phi_t, phi=phi)
 
@@ -509,15 +535,17 @@ def _random_shift(imgs: np.ndarray, pad: int, rng: np.random.Generator) -> np.nd
 
 def load_dataset(paths: Sequence[Path], method: str, image_size: int, history: int,
                  horizon: int, phi_source: PhiSource, phi_max_age: float = 0.5,
-                 camera: str = "wrist", progress: bool = False) -> LocalDataset:
-    """:class:`LocalDataset` of the episodes ``paths`` (errors name the file)."""
+                 camera: str = "wrist", progress: bool = False,
+                 targets: str = "commanded") -> LocalDataset:
+    """:class:`LocalDataset` of the episodes ``paths`` (errors name the file); ``targets``: where
+    the action chunks come from (:data:`TARGETS`)."""
     it = paths
     if progress:
         from tqdm import tqdm
 
         it = tqdm(paths, desc="loading episodes", unit="ep", leave=False)
-    eps = [load_episode_samples(p, method, image_size, history, horizon, phi_source, camera)
-           for p in it]
+    eps = [load_episode_samples(p, method, image_size, history, horizon, phi_source, camera,
+                                targets=targets) for p in it]
     return LocalDataset(eps, phi_max_age)
 
 

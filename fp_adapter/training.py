@@ -4,7 +4,10 @@
 
 * **Data**: the episodes of ``DIR`` with ``/labels/<label_method>`` (``adaptive`` by default),
   split by episode (:func:`fp_adapter.local_dataset.split_episodes`, seeded); normalisation
-  statistics from the training split only, stored in the weights.
+  statistics from the training split only, stored in the weights. The action chunks are the
+  demonstrations' commanded pose targets (``targets="commanded"``, the default; every episode
+  needs a command stream, checked before anything loads) or their measured TCP poses
+  (``"measured"``); the choice is in the checkpoint (``features.action_targets``).
 * **Optimisation** (supplementary "Training"): AdamW, lr 1e-4, cosine annealing over all steps of
   the run (per step, to 0), loss ``1 L_MIP + 1 L_frame + 1 L_wrench + 0.1 L_mask``
   (:func:`fp_adapter.local_policy.local_policy_losses`), gradient-norm clipping at 1, random image
@@ -39,6 +42,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from fp_adapter.demonstrations import require_command_streams
 from fp_adapter.local_checkpoint import (
     CONFIG_FILE,
     atomic_write,
@@ -49,6 +53,7 @@ from fp_adapter.local_checkpoint import (
     tensors_to_bytes,
 )
 from fp_adapter.local_dataset import (
+    TARGETS,
     DerivedPhi,
     LocalDataset,
     PhiSource,
@@ -82,7 +87,8 @@ class TrainConfig:
     ``cuda``), ``label_method``, ``camera`` (wrist), ``phi_max_age`` (s), ``image_shift`` (px),
     ``grad_clip`` (max gradient norm; 0 = off), ``eval_batch_size``, ``loss`` weights,
     ``force_scale`` (log-uniform range of the per-sample factor on the force history:
-    :meth:`~fp_adapter.local_dataset.LocalDataset.batch`)."""
+    :meth:`~fp_adapter.local_dataset.LocalDataset.batch`), ``targets`` (where the action chunks
+    come from: ``"commanded"`` or ``"measured"``, :data:`~fp_adapter.local_dataset.TARGETS`)."""
 
     epochs: int = 10
     batch_size: int = 64
@@ -100,6 +106,7 @@ class TrainConfig:
     grad_clip: float = 1.0
     eval_batch_size: int = 256
     loss: LossWeights = field(default_factory=LossWeights)
+    targets: str = "commanded"
 
     def __post_init__(self) -> None:
         for name in ("epochs", "batch_size", "threads", "eval_batch_size"):
@@ -114,6 +121,8 @@ class TrainConfig:
                              f"{self.force_scale!r}")
         if self.device not in ("auto", "cpu", "cuda"):
             raise ValueError(f"device must be auto, cpu or cuda, got {self.device!r}")
+        if self.targets not in TARGETS:
+            raise ValueError(f"targets must be one of {TARGETS}, got {self.targets!r}")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -355,6 +364,8 @@ def train(data_dir: str | os.PathLike, out_dir: str | os.PathLike,
     paths = list_training_episodes(data_dir)
     if episode_filter is not None:
         paths = episode_filter(paths)
+    if cfg.targets == "commanded":
+        require_command_streams(paths)
     train_paths, val_paths = split_episodes(paths, cfg.val_fraction, cfg.seed)
     prev = None
     if resume:
@@ -371,10 +382,14 @@ def train(data_dir: str | os.PathLike, out_dir: str | os.PathLike,
         if done != {"train": [p.name for p in train_paths], "val": [p.name for p in val_paths]}:
             raise ValueError(f"{out / CONFIG_FILE}: training.split differs from the split of "
                              f"{data_dir} with seed {cfg.seed}: resume needs the same data")
+        done_targets = prev["features"].get("action_targets", "measured")
+        if done_targets != cfg.targets:
+            raise ValueError(f"{out / CONFIG_FILE}: features.action_targets is {done_targets!r}, "
+                             f"this run's targets {cfg.targets!r}: resume needs the same targets")
     phi_source = phi_source or DerivedPhi()
     load = lambda ps: load_dataset(  # noqa: E731
         ps, cfg.label_method, model_cfg.image_size, model_cfg.history, model_cfg.horizon,
-        phi_source, cfg.phi_max_age, cfg.camera, progress and rank == 0)
+        phi_source, cfg.phi_max_age, cfg.camera, progress and rank == 0, cfg.targets)
     train_ds = load(train_paths)
     val_ds = load(val_paths) if val_paths else None
     if phi_source.dim != model_cfg.phi_dim:
@@ -462,7 +477,7 @@ def train(data_dir: str | os.PathLike, out_dir: str | os.PathLike,
             training = {**summary_base, "epochs_done": epoch + 1, "steps_done": step,
                         "params": net.n_params(), "final_val": val_metrics}
             save_checkpoint(out, net, phi_source.describe(), training, cfg.camera,
-                            cfg.label_method)
+                            cfg.label_method, cfg.targets)
             _save_state(out, opt, names, {"epoch": epoch + 1, "step": step, "history": history})
             atomic_write(out / METRICS_FILE, (json.dumps(
                 {"history": history, "final_val": val_metrics}, indent=2) + "\n").encode())

@@ -12,7 +12,10 @@ current TCP pose, world axes, normalised with the training set's statistics. Way
 is due ``k * action_dt`` s after the observation.
 
 **Training** (:func:`train_vision_policy`): one sample per global image of every episode; the
-targets are the recorded TCP poses at ``t + k * action_dt`` (held at the episode's end); Adam with
+targets are the commanded pose targets of the episode's command stream at ``t + k * action_dt``
+(``TrainSettings.targets = "commanded"``, the default: what the operator commanded, which leads
+the TCP under load) or the measured TCP poses (``"measured"``), relative to the measured TCP at
+``t`` and held at the episode's end; the choice is in the checkpoint (``action_targets``); Adam with
 cosine decay, smooth-L1 loss, random image shifts of up to 3 px; a held-out fraction of episodes
 gives the validation loss; the weights with the best validation loss are kept (the last ones
 without a validation set). A tqdm bar shows progress; ``loss.png`` plots the loss curves.
@@ -99,7 +102,8 @@ class VisionPolicyConfig:
 
 @dataclass(frozen=True)
 class TrainSettings:
-    """Training hyper-parameters (``lr`` for Adam, ``threads`` torch CPU threads, ``seed``)."""
+    """Training hyper-parameters (``lr`` for Adam, ``threads`` torch CPU threads, ``seed``,
+    ``targets`` where the chunks come from: ``"commanded"`` or ``"measured"``)."""
 
     epochs: int = 30
     batch_size: int = 64
@@ -115,6 +119,7 @@ class TrainSettings:
     seed: int = 0
     channels: tuple[int, ...] = field(default=(16, 32, 32, 32))
     feature_dim: int = 128
+    targets: str = "commanded"
 
 
 # -- geometry helpers -----------------------------------------------------------------------------
@@ -188,12 +193,15 @@ def VisionMotorNet(cfg: VisionPolicyConfig):  # noqa: N802 - a module factory na
 
 
 # -- data -----------------------------------------------------------------------------------------
-def _episode_samples(ep, horizon: int, dt: float, size: int, camera: str):
+def _episode_samples(ep, horizon: int, dt: float, size: int, camera: str,
+                     targets: str = "commanded"):
     from fp_adapter.action_chunk import matrices_to_rotvecs
+    from fp_adapter.local_dataset import target_stream
 
     st = ep.state
     t, pose = st.t, st.tcp_pose
     R_all = _quat_to_R(pose[:, 3:])
+    goal = target_stream(ep, targets)  # poses at the state times t
     seq = ep.images(camera)
     imgs, poses, deltas = [], [], []
     for frame in seq:
@@ -202,8 +210,8 @@ def _episode_samples(ep, horizon: int, dt: float, size: int, camera: str):
         tk = frame.t + dt * np.arange(1, horizon + 1)
         ik = np.clip(np.searchsorted(t, tk), 0, t.shape[0] - 1)
         d = np.empty((horizon, 6))
-        d[:, :3] = np.stack([np.interp(tk, t, pose[:, j]) for j in range(3)], axis=1) - p0
-        d[:, 3:] = matrices_to_rotvecs(R_all[ik] @ R0.T)
+        d[:, :3] = np.stack([np.interp(tk, t, goal.p[:, j]) for j in range(3)], axis=1) - p0
+        d[:, 3:] = matrices_to_rotvecs(goal.R[ik] @ R0.T)
         imgs.append(_resize(frame.rgb, size))
         poses.append(pose[i0])
         deltas.append(d)
@@ -211,15 +219,16 @@ def _episode_samples(ep, horizon: int, dt: float, size: int, camera: str):
 
 
 def build_dataset(paths: list[Path], horizon: int, dt: float, size: int,
-                  camera: str = "global") -> dict[str, np.ndarray]:
+                  camera: str = "global", targets: str = "commanded") -> dict[str, np.ndarray]:
     """Samples of the episode files ``paths``: ``images`` (S, size, size, 3) uint8, ``poses``
-    (S, 7), ``deltas`` (S, H, 6) and ``episode`` (S,) indices into ``paths``."""
+    (S, 7) measured, ``deltas`` (S, H, 6) of the ``targets`` poses (``"commanded"`` or
+    ``"measured"``) relative to them, and ``episode`` (S,) indices into ``paths``."""
     from fp_adapter.demonstrations import load_episode
 
     imgs, poses, deltas, epi = [], [], [], []
     for k, p in enumerate(paths):
         ep = load_episode(p)
-        a, b, c = _episode_samples(ep, horizon, dt, size, camera)
+        a, b, c = _episode_samples(ep, horizon, dt, size, camera, targets)
         imgs += a
         poses += b
         deltas += c
@@ -472,7 +481,8 @@ def train_vision_policy(demo_dir: str | os.PathLike, out_dir: str | os.PathLike,
     torch = _torch()
     from tqdm import tqdm
 
-    from fp_adapter.demonstrations import list_episodes, load_episode
+    from fp_adapter.demonstrations import list_episodes, load_episode, require_command_streams
+    from fp_adapter.local_dataset import TARGETS
     from fp_adapter.seeds import episode_seeds
 
     s = settings
@@ -480,11 +490,15 @@ def train_vision_policy(demo_dir: str | os.PathLike, out_dir: str | os.PathLike,
     paths = list_episodes(demo_dir)
     if not paths:
         raise ValueError(f"{demo_dir}: no episode files (collect some with `fp-adapter collect`)")
+    if s.targets not in TARGETS:
+        raise ValueError(f"targets must be one of {TARGETS}, got {s.targets!r}")
+    if s.targets == "commanded":
+        require_command_streams(paths)
     tasks = sorted({load_episode(p).task for p in paths})
     torch.set_num_threads(s.threads)
     torch.manual_seed(s.seed)
     rng = np.random.default_rng(s.seed)
-    data = build_dataset(paths, s.horizon, s.action_dt, s.image_size, s.camera)
+    data = build_dataset(paths, s.horizon, s.action_dt, s.image_size, s.camera, s.targets)
     n_val = int(round(s.val_fraction * len(paths))) if len(paths) > 1 else 0
     val_eps = set(rng.permutation(len(paths))[:n_val].tolist())
     is_val = np.array([e in val_eps for e in data["episode"]])
@@ -563,8 +577,9 @@ def train_vision_policy(demo_dir: str | os.PathLike, out_dir: str | os.PathLike,
                "train_loss": round(train_curve[-1], 5),
                "val_loss": round(min(val_curve), 5) if val_curve else None,
                "wall_s": round(time.perf_counter() - t0, 1), "loss_png": str(png),
+               "targets": s.targets,
                "params": int(sum(p.numel() for p in model.parameters()))}
-    save_checkpoint(out, model, cfg, {"training": {
+    save_checkpoint(out, model, cfg, {"action_targets": s.targets, "training": {
         **{k: v for k, v in asdict(s).items()}, "demos": str(demo_dir),
         "episodes": [p.name for p in paths], "demo_seeds": episode_seeds(paths),
         "train_curve": train_curve, "val_curve": val_curve,

@@ -41,7 +41,7 @@ VISION=(--global-policy plugins/vision_global.py)  # phi of the frozen vision-gl
 # global inference (a diffusion policy on a GPU), 5 ms for the local policy (its p95 on 2 CPU
 # threads is ~3 ms: `fp-adapter bench local-policy`).
 ev() {  # eval arguments...
-  $FP eval --workers "$WORKERS" --out "$R" --latency 0.1 --local-latency 0.005 "$@"
+  $FP eval --workers "$WORKERS" --out "$R" --latency 0.1 --local-latency 0.005 --overwrite "$@"
 }
 
 # 1. demonstrations (seeds below 20000; evaluations use 20000+)

@@ -17,9 +17,15 @@ tool); ``images``: camera name -> ``{"rgb", "depth", "t", "K", "pose"}`` of the 
 ``privileged`` (object poses; for experts and metrics only), ``gt_frame``.
 
 A recorder (``fp_adapter.demonstrations.EpisodeWriter``) gets every 1 kHz state, every image, the
-ground-truth frame at the control rate, stage events (``"push"``, ``"flip_partial"``, ...) and
+ground-truth frame at the control rate, stage events (``"push"``, ``"flip_partial"``, ...),
 task-phase changes as events named ``"phase:<name>"`` (the phases of the task's
-``power_source_prior``).
+``power_source_prior``) and the command stream: ``add_command(t, cmd, pose, target_hold)`` on the
+first tick that executes a command the controller had not executed before (a new command, a
+fault's hold), with the controller's pose target at that tick; after a rejected command, whose
+predecessor keeps running, the same command again with its advanced target, so that "pose + twist
+x (t - t_row)" is the target at every later tick until the next row. ``target_hold`` is True when
+:meth:`TaskEnv.step` advances the target along the twist (False for ticks driven one by one, as
+``fp_adapter.robot_interface.SimRobot`` does).
 
 Scripted external push (:class:`Disturbance`, a contact-robustness experiment): give
 ``TaskEnv(..., disturbance=d)`` or call ``env.set_disturbance(d)`` (either takes effect at the next
@@ -71,6 +77,9 @@ class Recorder(Protocol):
     def add_gt_frame(self, t: float, origin: np.ndarray, R: np.ndarray, kind: str) -> None: ...
 
     def add_stage(self, t: float, name: str) -> None: ...
+
+    def add_command(self, t: float, cmd: MotionForceCommand, pose: np.ndarray,
+                    target_hold: bool) -> None: ...
 
 
 def default_cameras(width: int = 128, height: int = 128, depth: bool = False) -> tuple:
@@ -200,6 +209,8 @@ class TaskEnv:
         self._stage_seen: dict[str, float] = {}
         self._phase = None
         self._ticks = 0
+        self._cmd_recorded: MotionForceCommand | None = None  # last command given to recorder
+        self._stepping = False  # inside step(): the target advances along the twist
         self._push = self.disturbance  # this episode's push; None once its window has ended
         self._push_on = False
         self.disturbance_window = None
@@ -217,11 +228,17 @@ class TaskEnv:
             ctl.set_command(cmd)
         except (CommandRejected, ControllerFault) as exc:
             self.faults.append(f"t={be.t:.3f}s {type(exc).__name__}: {exc}")
+            if ctl.cmd is not None and ctl.cmd.twist.any():
+                self._cmd_recorded = None  # no advance on this step's first tick: re-record
         n = max(1, int(round(1.0 / (self.control_hz * be.dt))))
-        for k in range(n):
-            if k > 0:
-                ctl.advance_target(be.dt)
-            self._tick()
+        self._stepping = True
+        try:
+            for k in range(n):
+                if k > 0:
+                    ctl.advance_target(be.dt)
+                self._tick()
+        finally:
+            self._stepping = False
         self.task.update_stages(be, be.t)
         self._record_gt()
         self._emit_stage_events()
@@ -250,6 +267,9 @@ class TaskEnv:
         if self.recorder is not None:
             pose = np.concatenate([model.p, matrix_to_quat(model.R)])
             self.recorder.add_state(st.t, pose, model.J @ st.dq, st.wrench, st.q, st.dq, 0.0)
+            if ctl.cmd is not self._cmd_recorded:  # what compute() executed on this tick
+                self._cmd_recorded = ctl.cmd
+                self.recorder.add_command(st.t, ctl.cmd, ctl.pose_target, self._stepping)
         if ctl.fault is not None and (not self.faults or "fault" not in self.faults[-1]):
             self.faults.append(f"t={st.t:.3f}s controller fault: {ctl.fault.reason}")
         be.step(tau)

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from fp_adapter import demonstrations as dm
+from fp_adapter.hybrid_controller import MotionForceCommand
 from fp_adapter.spatial import axis_angle_to_matrix, frame_with_z, matrix_to_quat
 
 REPO = Path(__file__).resolve().parents[1]
@@ -37,6 +38,11 @@ def _motion(t: float) -> tuple[np.ndarray, np.ndarray]:
     p = np.array([0.5 + 0.05 * math.cos(t), 0.05 * math.sin(t), 0.2])
     v = np.array([-0.05 * math.sin(t), 0.05 * math.cos(t), 0.0])
     return np.concatenate([p, matrix_to_quat(R)]), np.concatenate([v, [0.0, 0.0, 0.5]])
+
+
+def _command(pose: np.ndarray, twist: np.ndarray | None = None) -> MotionForceCommand:
+    """A pure motion command to ``pose`` with feed-forward ``twist`` (default none)."""
+    return MotionForceCommand(pose=pose, twist=np.zeros(6) if twist is None else twist)
 
 
 def _image(k: int, h: int = 96, w: int = 128) -> np.ndarray:
@@ -76,6 +82,8 @@ def write_episode(path: Path, seed: int = 0, duration: float = 2.0, jitter: bool
             dq = np.full(7, 0.01)
             w.add_state(t[k], pose, twist, wrench, q, dq, 0.04)
             rows.append((pose, twist, wrench, q, dq))
+            if k % 20 == 0:  # a 50 Hz command stream leading the TCP by 5 mm along x
+                w.add_command(t[k], _command(pose + [0.005, 0, 0, 0, 0, 0, 0], twist))
         for k in range(m):
             cam_pose, _ = _motion(t_img[k])
             renderer = "pybullet-tiny" if k < m // 2 else "pybullet-tiny-mirror"
@@ -180,9 +188,12 @@ def test_state_buffer_grows_without_losing_rows(tmp_path):
     for k in range(1000):
         pose, twist = _motion(k * 1e-3)
         w.add_state(k * 1e-3, pose, twist, np.full(6, k), np.zeros(7), np.zeros(7), 0.0)
+        w.add_command(k * 1e-3, _command(pose))  # the command buffer (256 rows) grows too
     w.finish(True, {})
     ep = dm.load_episode(path)
     np.testing.assert_array_equal(ep.state.wrench[:, 0], np.arange(1000))
+    np.testing.assert_array_equal(ep.commands.t, ep.state.t)
+    np.testing.assert_allclose(ep.commands.pose[:, :3], ep.state.tcp_pose[:, :3], atol=1e-12)
     assert ep.gt_frames is None and ep.cameras == {} and ep.stage_events == []
 
 
@@ -260,6 +271,8 @@ def _short_writer(path: Path, n: int = 50) -> dm.EpisodeWriter:
     for k in range(n):
         pose, twist = _motion(k * 1e-3)
         w.add_state(k * 1e-3, pose, twist, np.zeros(6), np.zeros(7), np.zeros(7), 0.0)
+        if k == 0:
+            w.add_command(0.0, _command(pose))
     return w
 
 
@@ -433,6 +446,8 @@ def test_hard_crash_mid_write_keeps_finished_episodes(episode, tmp_path):
         for k in range(100):
             w.add_state(k * 1e-3, [0, 0, 0, 1, 0, 0, 0], np.zeros(6), np.zeros(6),
                         np.zeros(7), np.zeros(7), 0.0)
+        from fp_adapter.hybrid_controller import MotionForceCommand
+        w.add_command(0.0, MotionForceCommand(pose=[0, 0, 0, 1, 0, 0, 0]))
         w.finish(True, {{}})
     """)
     r = subprocess.run([sys.executable, "-c", script], capture_output=True, timeout=60)
@@ -480,6 +495,7 @@ def test_inspect_measures_rates_and_summarises(tmp_path):
     assert abs(s["state"]["rate_hz"] - 1000.0) < 10.0
     assert abs(s["cameras/front"]["rate_hz"] - 15.0) < 0.3
     assert abs(s["gt_frames"]["rate_hz"] - 50.0) < 0.5
+    assert abs(s["commands"]["rate_hz"] - 50.0) < 0.5 and rep["without_command_stream"] == []
     # the rate is (n - 1) / span: n / span would read 15.5 Hz for these 30 frames in ~1.93 s
     t = dm.load_episode(tmp_path / dm.episode_filename(0)).images("front").t
     per_ep = (len(t) - 1) / (t[-1] - t[0])

@@ -30,6 +30,8 @@ class EventLog:
 
     def add_gt_frame(self, *args) -> None: ...
 
+    def add_command(self, *args) -> None: ...
+
     def add_stage(self, t: float, name: str) -> None:
         self.events.append((t, name))
 

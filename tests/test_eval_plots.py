@@ -17,6 +17,7 @@ from fp_adapter.eval_plots import (
     plot_stage_bars,
     result_traces,
 )
+from fp_adapter.hybrid_controller import MotionForceCommand
 from fp_adapter.report import ci95
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -80,6 +81,7 @@ def _write_episode(path, seed: int, fz: float, contact_s: float, n: int = 300) -
             f = fz if t >= contact_s - 1e-12 else 0.0
             w.add_state(t, pose, np.zeros(6), np.array([0.0, 0.0, f, 0.0, 0.0, 0.0]),
                         np.zeros(7), np.zeros(7), 0.0)
+        w.add_command(0.0, MotionForceCommand(pose=pose))
         w.finish(True, {"push": 1.0})
 
 

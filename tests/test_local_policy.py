@@ -17,6 +17,7 @@ import torch
 
 from fp_adapter import demonstrations as dm
 from fp_adapter.global_policy import derive_phi
+from fp_adapter.hybrid_controller import MotionForceCommand
 from fp_adapter.local_checkpoint import (
     CONFIG_FILE,
     WEIGHTS_FILE,
@@ -86,6 +87,8 @@ def write_labelled_episode(path: Path, seed: int = 0, duration: float = 1.6) -> 
             f = _force(t, seed)
             w.add_state(t, _tcp(t), np.zeros(6), np.array([0.1, 0.0, -f, 0.0, 0.0, 0.0]),
                         np.zeros(7), np.zeros(7), 0.0)
+            # a command per tick at the TCP: commanded targets equal the measured poses
+            w.add_command(t, MotionForceCommand(pose=_tcp(t)), target_hold=False)
         K = np.array([[20.0, 0, 8], [0, 20.0, 8], [0, 0, 1]])
         for k in range(int(duration * 15)):
             t = k / 15.0
@@ -428,6 +431,8 @@ def test_train_writes_a_complete_checkpoint_and_is_deterministic(episodes, train
         assert (run_a / f).is_file(), f
     cfg = json.loads((run_a / "config.json").read_text())
     assert cfg["model"]["phi_dim"] == TINY.phi_dim and cfg["training"]["epochs_done"] == 2
+    assert cfg["features"]["action_targets"] == "commanded"  # the default, recorded
+    assert cfg["training"]["settings"]["targets"] == "commanded"
     assert set(a["final_val"]) >= {"mask_acc", "force_axis_err_deg_median", "force_err_rel"}
     assert (run_a / "loss_curves.png").read_bytes()[:4] == b"\x89PNG"
     train(episodes, tmp_path / "b", _fast_cfg(epochs=2), TINY, progress=False)

@@ -23,6 +23,7 @@ import pytest
 from fp_adapter import demonstrations as dm
 from fp_adapter import recording_safety as rs
 from fp_adapter.cli import main as cli_main
+from fp_adapter.hybrid_controller import MotionForceCommand
 
 REPO = Path(__file__).resolve().parents[1]
 K = np.array([[20.0, 0.0, 8.0], [0.0, 20.0, 8.0], [0.0, 0.0, 1.0]])
@@ -47,6 +48,7 @@ def _writer(path: Path, seed: int, task: str = "push-and-flip", **kw) -> dm.Epis
     """A short synthetic episode (50 ms of state, 4 frames with depth) ready to finish."""
     w = dm.EpisodeWriter(path, {"task": task, "backend": "pybullet", "seed": int(seed),
                                 "parameters": {"mass": 0.1 * (seed + 1)}}, **kw)
+    w.add_command(0.0, MotionForceCommand(pose=POSE))
     for k in range(50):
         w.add_state(k * 1e-3, POSE, np.zeros(6), np.array([0, 0, -seed, 0, 0, 0.0]), np.zeros(7),
                     np.zeros(7), 0.0)

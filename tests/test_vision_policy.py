@@ -12,6 +12,7 @@ import pytest
 
 from fp_adapter.cli import main
 from fp_adapter.demonstrations import EpisodeWriter, episode_filename, list_episodes
+from fp_adapter.hybrid_controller import MotionForceCommand
 from fp_adapter.local_checkpoint import rehash_checkpoint
 from fp_adapter.vision_policy import (
     CheckpointError,
@@ -37,6 +38,8 @@ def _tiny_demo(path: Path, seed: int, duration: float = 2.0) -> None:
         t = i / 1000.0
         pose = [x0 + 0.03 * t, 0.0, 0.1, 0.0, 1.0, 0.0, 0.0]
         w.add_state(t, pose, [0.03, 0, 0, 0, 0, 0], np.zeros(6), np.zeros(7), np.zeros(7), 0.0)
+        if i % 20 == 0:  # 50 Hz commands on the TCP's path: commanded = measured
+            w.add_command(t, MotionForceCommand(pose=pose, twist=[0.03, 0, 0, 0, 0, 0]))
     for k in range(int(duration * 15) + 1):
         t = k / 15.0
         rgb = np.full((SIZE, SIZE, 3), 90, np.uint8)
@@ -85,6 +88,7 @@ def test_smoke_training_one_epoch_gives_a_loadable_policy_with_chunk_and_phi(dem
     assert res["phi"].shape == (128,) and np.all(np.isfinite(res["phi"]))
     conf = json.loads((out / "config.json").read_text())
     assert conf["training"]["episodes"] == ["episode_000000.h5", "episode_000001.h5"]
+    assert conf["action_targets"] == conf["training"]["targets"] == rep["targets"] == "commanded"
     with pytest.raises(ValueError, match="no 'global' image"):
         pol({"t": 0.0, "tcp_pose": tcp, "images": {}})
 
