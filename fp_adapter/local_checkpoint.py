@@ -183,6 +183,17 @@ def check_checkpoint_hash(config_path: Path, conf: dict[str, Any], weights: byte
                               "original config.json")
 
 
+def _read_json_object(path: Path) -> dict[str, Any]:
+    """The JSON object in ``path``, or :class:`CheckpointError` naming the file."""
+    try:
+        obj = json.loads(path.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise CheckpointError(path, "file", f"not JSON ({exc})") from None
+    if not isinstance(obj, dict):
+        raise CheckpointError(path, "file", "not a JSON object")
+    return obj
+
+
 def rehash_checkpoint(directory: str | os.PathLike) -> Path:
     """Write ``HASH_FIELD`` into ``directory/config.json`` (atomically) for the weights beside it
     (``config["weights"]``, default ``model.safetensors``), e.g. for a checkpoint written before
@@ -190,12 +201,7 @@ def rehash_checkpoint(directory: str | os.PathLike) -> Path:
     weights must still match the config's ``weights_sha256``. Returns the config's path."""
     d = Path(directory)
     cpath = d / CONFIG_FILE
-    try:
-        conf = json.loads(cpath.read_text())
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise CheckpointError(cpath, "file", f"not JSON ({exc})") from None
-    if not isinstance(conf, dict):
-        raise CheckpointError(cpath, "file", "not a JSON object")
+    conf = _read_json_object(cpath)
     wpath = d / _weights_name(cpath, conf.get("weights", WEIGHTS_FILE))
     data = wpath.read_bytes()
     if hashlib.sha256(data).hexdigest() != conf.get("weights_sha256"):
@@ -363,12 +369,7 @@ def _read(directory: str | os.PathLike) -> tuple[dict[str, Any], bytes]:
         raise FileNotFoundError(f"{directory}: no such checkpoint directory")
     if not path.is_file():
         raise CheckpointError(path, "file", "missing")
-    try:
-        cfg = json.loads(path.read_text())
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise CheckpointError(path, "file", f"not JSON ({exc})") from None
-    if not isinstance(cfg, dict):
-        raise CheckpointError(path, "file", "not a JSON object")
+    cfg = _read_json_object(path)
     if cfg.get("format") != CHECKPOINT_FORMAT:
         raise CheckpointError(path, "format", f"is {cfg.get('format')!r}, expected "
                                               f"{CHECKPOINT_FORMAT!r}")
