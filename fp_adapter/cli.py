@@ -484,6 +484,83 @@ def wrap_cmd(file: str | None, policy_name: str | None, task: str, backend: str,
             click.echo(f"{k}: {v}")
 
 
+# -- closed-loop model selection (fp_adapter.model_selection), shared by train and train-global ---
+SELECT_OPTIONS = ("select_trials", "select_seed", "select_workers", "select_latency",
+                  "select_local_latency", "select_max_seconds", "select_backend")
+
+
+def _selection_options(f):
+    """The ``--select-*`` options of ``train`` and ``train-global``."""
+    for decorator in reversed((
+            click.option("--select-every", type=click.IntRange(0, 100000), default=0,
+                         show_default=True,
+                         help="Choose the checkpoint by closed-loop success: every K epochs (and "
+                              "after the last) a candidate goes to OUT/candidates/epoch_NNN; "
+                              "after training each runs on validation seeds and the best "
+                              "becomes the checkpoint in --out (0: no selection)."),
+            click.option("--select-trials", type=click.IntRange(1, 10000), default=10,
+                         show_default=True, help="Closed-loop trials per candidate."),
+            click.option("--select-seed", type=int, default=10000, show_default=True,
+                         help="Trial k of every candidate uses layout seed SEED + k; the seeds "
+                              "must lie in the validation range 10000-19999 and miss the "
+                              "demonstrations' seeds."),
+            click.option("--select-workers", type=click.IntRange(1, 256), default=2,
+                         show_default=True, help="Parallel trial processes per candidate."),
+            click.option("--select-latency", type=click.FloatRange(0.0, 10.0), default=0.1,
+                         show_default=True, help="Injected global inference latency (s)."),
+            click.option("--select-local-latency", type=click.FloatRange(0.0, 1.0), default=0.005,
+                         show_default=True, help="Injected local inference latency (s)."),
+            click.option("--select-max-seconds", type=click.FloatRange(0.1, 600.0), default=None,
+                         help="Cap on simulated seconds per trial [default: the task's "
+                              "duration]."),
+            click.option("--select-backend", default="pybullet", show_default=True,
+                         help="Simulation backend of the selection trials."))):
+        f = decorator(f)
+    return f
+
+
+def _selection_spec(ctx: click.Context, kind: str, params: dict, only: tuple[str, ...] = (),
+                    **extra: object):
+    """The :class:`~fp_adapter.model_selection.SelectionSpec` of the ``--select-*`` options
+    ``params`` (plus ``extra`` fields), or None without ``--select-every``; then any other
+    ``--select-*`` option given (those of :data:`SELECT_OPTIONS` and ``only``) is a usage
+    error rather than silently ignored."""
+    from click.core import ParameterSource
+
+    if not params["select_every"]:
+        given = [name for name in (*SELECT_OPTIONS, *only)
+                 if ctx.get_parameter_source(name) not in (ParameterSource.DEFAULT, None)]
+        if given:
+            raise click.UsageError(f"--{given[0].replace('_', '-')} needs --select-every K")
+        return None
+    from fp_adapter.model_selection import SelectionSpec
+
+    return SelectionSpec(kind=kind, every=params["select_every"], trials=params["select_trials"],
+                         seed=params["select_seed"], workers=params["select_workers"],
+                         latency_s=params["select_latency"],
+                         local_latency_s=params["select_local_latency"],
+                         backend=params["select_backend"],
+                         max_seconds=params["select_max_seconds"], **extra)
+
+
+def _run_selection(spec, out_dir: str, epochs: int, task: str, as_json: bool) -> dict:
+    """Evaluate the candidates, install the best; the ``selection`` entry of the summary."""
+    from fp_adapter.model_selection import select_checkpoint, summary
+
+    record = select_checkpoint(out_dir, spec, epochs, task, progress=not as_json)
+    for c in record["candidates"]:
+        if c["seed_warning"]:
+            click.echo(f"fp-adapter: warning: selection, epoch {c['epoch']}: "
+                       f"{c['seed_warning']}", err=True)
+    return summary(record, out_dir)
+
+
+def _selection_line(sel: dict) -> str:
+    return (f"epoch {sel['chosen_epoch']} of " + ", ".join(
+        f"{c['epoch']} (final {100 * c['final']:.1f}%, stages {c['mean_stages']:.2f})"
+        for c in sel["candidates"]) + f"; {sel['file']}")
+
+
 @cli.command("train-global")
 @click.argument("demos", type=click.Path(exists=True, file_okay=False))
 @click.option("--out", required=True, type=click.Path(file_okay=False),
@@ -505,25 +582,51 @@ def wrap_cmd(file: str | None, policy_name: str | None, task: str, backend: str,
               help="Fraction of episodes held out for the validation loss.")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--targets", type=TARGETS, default="commanded", show_default=True, help=TARGETS_HELP)
+@_selection_options
+@click.option("--select-method", type=click.Choice(["global", "global+scheduler"]),
+              default="global", show_default=True,
+              help="How the candidates run: the vision policy alone (sequential) or with the "
+                   "scheduler.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON summary object.")
-def train_global_cmd(demos: str, out: str, epochs: int, batch_size: int, lr: float, horizon: int,
-                     action_dt: float, image_size: int, threads: int, val_fraction: float,
-                     seed: int, targets: str, as_json: bool) -> None:
+@click.pass_context
+def train_global_cmd(ctx: click.Context, demos: str, out: str, epochs: int, batch_size: int,
+                     lr: float, horizon: int, action_dt: float, image_size: int, threads: int,
+                     val_fraction: float, seed: int, targets: str, select_method: str,
+                     as_json: bool, **select: object) -> None:
     """Train the reference vision-only global policy on the demonstrations in DEMOS.
 
     Global camera image + TCP pose -> a chunk of HORIZON absolute TCP poses ACTION_DT s apart
     (position control only); its penultimate feature is the global feature phi. Run it with
-    `fp-adapter wrap plugins/vision_global.py --option checkpoint=OUT`. JSON keys: out,
-    episodes, samples, epochs, train_loss, val_loss, wall_s, loss_png, params, targets.
+    `fp-adapter wrap plugins/vision_global.py --option checkpoint=OUT`. Without --select-every
+    OUT holds the weights of the best validation loss; with it, the candidate with the best
+    closed-loop success on validation seeds (fp_adapter/model_selection.py; the record is in
+    OUT/config.json's `selection` and OUT/selection.json). JSON keys: out, episodes, samples,
+    epochs, train_loss, val_loss, wall_s, loss_png, params, targets, selection (with
+    --select-every: chosen_epoch, seeds, method, policy, file, candidates [{epoch, final,
+    mean_stages}]).
     """
     from fp_adapter.vision_policy import TrainSettings, train_vision_policy
 
     _check_output_dir(out)
+    sel = _selection_spec(ctx, "global", select, ("select_method",), method=select_method)
+    if sel is not None:
+        from fp_adapter.demonstrations import list_episodes
+        from fp_adapter.model_selection import prepare
+
+        paths = list_episodes(demos)
+        if not paths:
+            raise ValueError(f"{demos}: no episode files (collect some with `fp-adapter "
+                             f"collect`)")
+        sel_task = prepare(sel, paths)
     rep = train_vision_policy(demos, out, TrainSettings(
         epochs=epochs, batch_size=batch_size, lr=lr, horizon=horizon, action_dt=action_dt,
         image_size=image_size, threads=threads, val_fraction=val_fraction, seed=seed,
         targets=targets),
-        progress=not as_json)
+        progress=not as_json, candidate_every=0 if sel is None else sel.every)
+    if sel is not None:
+        rep["selection"] = _run_selection(sel, out, epochs, sel_task, as_json)
+        if not as_json:
+            rep["selection"] = _selection_line(rep["selection"])
     _emit(rep, as_json)
 
 
@@ -623,11 +726,22 @@ def plot_frames_cmd(directory: str, index: int, out: str, method: str) -> None:
 @click.option("--global-option", "global_options", multiple=True, metavar="KEY=VALUE",
               help="Option for the global policy's factory (repeatable), as in `wrap --option`.")
 @click.option("--targets", type=TARGETS, default="commanded", show_default=True, help=TARGETS_HELP)
+@_selection_options
+@click.option("--select-policy", default=None,
+              help="Global policy the candidates run with (method force-policy): a plug-in "
+                   "FILE.py, an installed name or a reference plug-in [default: the "
+                   "--global-policy file with its --global-option values, whose phi the local "
+                   "policy needs; else scripted-privileged].")
+@click.option("--select-option", "select_options", multiple=True, metavar="KEY=VALUE",
+              help="Option for --select-policy's factory (repeatable; not with "
+                   "--global-policy).")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object (no progress bar).")
-def train_cmd(directory: str, out_dir: str, epochs: int, batch_size: int, resume: bool,
-              label_method: str, val_fraction: float, lr: float, seed: int, threads: int,
-              global_file: str | None, global_options: tuple[str, ...], targets: str,
-              as_json: bool) -> None:
+@click.pass_context
+def train_cmd(ctx: click.Context, directory: str, out_dir: str, epochs: int, batch_size: int,
+              resume: bool, label_method: str, val_fraction: float, lr: float, seed: int,
+              threads: int, global_file: str | None, global_options: tuple[str, ...],
+              targets: str, select_policy: str | None, select_options: tuple[str, ...],
+              as_json: bool, **select: object) -> None:
     """Train the local force policy on the labelled demonstrations in DIRECTORY.
 
     Episodes are split by episode into training and validation; normalisation statistics come
@@ -636,15 +750,39 @@ def train_cmd(directory: str, out_dir: str, epochs: int, batch_size: int, resume
     the CPU by default; under `torchrun --nproc_per_node N` it trains with DDP (one GPU each
     when there are GPUs). Prints the validation metrics of the last epoch (mask accuracy per
     axis, force-axis angle error, reference-force error, action error) and the wall time.
+    With --select-every K the checkpoint in --out is instead the candidate (every K epochs and
+    the last) with the best closed-loop success on validation seeds (fp_adapter/
+    model_selection.py; the record is in config.json's `selection` and --out/selection.json;
+    JSON key selection: chosen_epoch, seeds, method, policy, file, candidates [{epoch, final,
+    mean_stages}]).
     """
     import os
 
     # Idle OpenMP threads sleep instead of spinning: with the other core busy, spinning threads
     # slow training ~3x (measured). Only effective before torch is first imported.
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-    from fp_adapter.training import TrainConfig, train
+    from fp_adapter.training import TrainConfig, dist_env, train
+    from fp_adapter.wrap import parse_options
 
     _check_output_dir(out_dir)
+    sel = None
+    if select["select_every"]:
+        from fp_adapter.local_dataset import list_training_episodes
+        from fp_adapter.model_selection import (
+            check_resumed_candidates,
+            local_selection_policy,
+            prepare,
+        )
+
+        policy, opts = local_selection_policy(
+            select_policy, global_file, parse_options(global_options),
+            parse_options(select_options))
+        sel = _selection_spec(ctx, "local", select, policy=policy, options=opts)
+        sel_task = prepare(sel, list_training_episodes(directory))
+        if resume:
+            check_resumed_candidates(out_dir, epochs, sel.every)
+    else:
+        _selection_spec(ctx, "local", select, ("select_policy", "select_options"))
     phi_source = None
     if global_file is not None:
         from pathlib import Path
@@ -653,7 +791,7 @@ def train_cmd(directory: str, out_dir: str, epochs: int, batch_size: int, resume
         from fp_adapter.global_policy import PolicyContext
         from fp_adapter.local_dataset import PolicyPhi
         from fp_adapter.plugin_manager import make_plugin_manager
-        from fp_adapter.wrap import find_policy, parse_options
+        from fp_adapter.wrap import find_policy
 
         eps = list_episodes(directory)
         if not eps:
@@ -667,7 +805,9 @@ def train_cmd(directory: str, out_dir: str, epochs: int, batch_size: int, resume
     cfg = TrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, val_fraction=val_fraction,
                       seed=seed, threads=threads, label_method=label_method, targets=targets)
     res = train(directory, out_dir, cfg, resume=resume, progress=not as_json,
-                phi_source=phi_source)
+                phi_source=phi_source, candidate_every=0 if sel is None else sel.every)
+    if sel is not None and dist_env()[1] == 0:  # one selection: on rank 0 under torchrun
+        res["selection"] = _run_selection(sel, out_dir, epochs, sel_task, as_json)
     if as_json:
         click.echo(json.dumps(res))
         return
@@ -678,6 +818,8 @@ def train_cmd(directory: str, out_dir: str, epochs: int, batch_size: int, resume
               "action_pos_err_mm"):
         if k in v:
             summary[f"val.{k}"] = v[k]
+    if "selection" in res:
+        summary["selection"] = _selection_line(res["selection"])
     _emit(summary, False)
 
 

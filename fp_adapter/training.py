@@ -20,6 +20,9 @@
   split, so that evaluations can warn on overlap); all atomic, so an interrupted run resumes
   from its last finished epoch with the same result as an uninterrupted one (the shuffles, image
   shifts, phi ages and MIP noise of epoch ``e`` come from ``seed`` and ``e`` alone).
+* **Candidates** (``candidate_every`` K > 0, ``--select-every K``): the checkpoint of every K-th
+  epoch and of the last also goes to ``CKPT_DIR/candidates/epoch_NNN/``, for closed-loop
+  selection (:mod:`fp_adapter.model_selection`, run after training by the CLI).
 * **DDP**: under ``torchrun`` (``WORLD_SIZE`` > 1) each process joins the group (NCCL on CUDA,
   gloo on CPU), takes every ``WORLD_SIZE``-th sample of the epoch's shuffle (same number of steps
   on every rank) and wraps the model in ``DistributedDataParallel``; the batch size is per
@@ -67,6 +70,12 @@ from fp_adapter.local_policy import (
     LocalPolicyNet,
     LossWeights,
     local_policy_losses,
+)
+from fp_adapter.model_selection import (
+    SELECTION_FILE,
+    candidate_dir,
+    candidate_epochs,
+    check_no_candidates,
 )
 from fp_adapter.seeds import episode_seeds
 
@@ -328,6 +337,21 @@ def _check_fresh(out: Path, resume: bool) -> None:
                          f"it, or choose another output directory")
 
 
+def _last_epoch_weights(out: Path, prev: dict, done_epochs: int) -> Path:
+    """Where a resumed run's weights are: ``out`` itself, or, when its checkpoint was chosen by
+    closed-loop selection (a ``selection`` record), the candidate of its last epoch (always
+    written); a stale ``selection.json`` is removed, since ``out`` is about to change."""
+    if "selection" not in prev:
+        return out
+    last = candidate_dir(out, done_epochs)
+    if not (last / CONFIG_FILE).is_file():
+        raise ValueError(f"{out / CONFIG_FILE}: holds the checkpoint selected from epoch "
+                         f"{prev['selection'].get('chosen_epoch')}, and the candidate of the last "
+                         f"epoch {done_epochs} ({last}) is missing: cannot resume")
+    (out / SELECTION_FILE).unlink(missing_ok=True)
+    return last
+
+
 def _demo_origin(paths: list[Path]) -> dict[str, str]:
     """``demo_task`` / ``demo_backend``: the task and simulator of the training episodes (one
     value each, or the sorted values joined with ``+``)."""
@@ -344,11 +368,16 @@ def _demo_origin(paths: list[Path]) -> dict[str, str]:
 def train(data_dir: str | os.PathLike, out_dir: str | os.PathLike,
           cfg: TrainConfig = TrainConfig(), model_cfg: LocalPolicyConfig | None = None,
           resume: bool = False, progress: bool = True, phi_source: PhiSource | None = None,
-          episode_filter: Callable[[list[Path]], list[Path]] | None = None) -> dict[str, Any]:
+          episode_filter: Callable[[list[Path]], list[Path]] | None = None,
+          candidate_every: int = 0) -> dict[str, Any]:
     """Train on the labelled episodes of ``data_dir`` into the checkpoint directory ``out_dir``
     (module docstring); returns a summary (epochs, wall time, params, final validation metrics,
     the episodes of each split). ``phi_source``: :class:`~fp_adapter.local_dataset.DerivedPhi`
-    by default. ``episode_filter`` may restrict the episode list (tests)."""
+    by default. ``episode_filter`` may restrict the episode list (tests). ``candidate_every``
+    (> 0): also write the checkpoint of every ``candidate_every``-th epoch and of the last to
+    ``out_dir/candidates/epoch_NNN`` for closed-loop selection
+    (:mod:`fp_adapter.model_selection`). Resuming a run whose checkpoint was selected continues
+    from the weights of its last epoch (its candidate), not the selected ones."""
     t_start = time.perf_counter()
     world, rank, local_rank = dist_env()
     device = _device(cfg, local_rank)
@@ -360,6 +389,10 @@ def train(data_dir: str | os.PathLike, out_dir: str | os.PathLike,
         torch.cuda.set_device(device)
     out = Path(out_dir)
     _check_fresh(out, resume)
+    if candidate_every < 0:
+        raise ValueError(f"candidate_every must be >= 0, got {candidate_every}")
+    if candidate_every and not resume:
+        check_no_candidates(out)
     model_cfg = model_cfg or LocalPolicyConfig()
     paths = list_training_episodes(data_dir)
     if episode_filter is not None:
@@ -406,7 +439,7 @@ def train(data_dir: str | os.PathLike, out_dir: str | os.PathLike,
         if prev["phi"] != phi_source.describe():
             raise ValueError(f"{out / CONFIG_FILE}: phi {prev['phi']} differs from this run's "
                              f"{phi_source.describe()}: resume needs the same phi source")
-        net, _ = load_checkpoint(out)
+        net, _ = load_checkpoint(_last_epoch_weights(out, prev, done_epochs))
     net.to(device).train()
     module = PolicyWithLoss(net, cfg.loss).to(device)
     model: nn.Module = module
@@ -478,6 +511,9 @@ def train(data_dir: str | os.PathLike, out_dir: str | os.PathLike,
                         "params": net.n_params(), "final_val": val_metrics}
             save_checkpoint(out, net, phi_source.describe(), training, cfg.camera,
                             cfg.label_method, cfg.targets)
+            if candidate_every and epoch + 1 in candidate_epochs(cfg.epochs, candidate_every):
+                save_checkpoint(candidate_dir(out, epoch + 1), net, phi_source.describe(),
+                                training, cfg.camera, cfg.label_method, cfg.targets)
             _save_state(out, opt, names, {"epoch": epoch + 1, "step": step, "history": history})
             atomic_write(out / METRICS_FILE, (json.dumps(
                 {"history": history, "final_val": val_metrics}, indent=2) + "\n").encode())

@@ -18,7 +18,9 @@ the TCP under load) or the measured TCP poses (``"measured"``), relative to the 
 ``t`` and held at the episode's end; the choice is in the checkpoint (``action_targets``); Adam with
 cosine decay, smooth-L1 loss, random image shifts of up to 3 px; a held-out fraction of episodes
 gives the validation loss; the weights with the best validation loss are kept (the last ones
-without a validation set). A tqdm bar shows progress; ``loss.png`` plots the loss curves.
+without a validation set). A tqdm bar shows progress; ``loss.png`` plots the loss curves. With
+``candidate_every`` the weights at every K-th epoch (and the last) are also written to
+``candidates/epoch_NNN/`` for closed-loop selection (:mod:`fp_adapter.model_selection`).
 
 **Checkpoint** (a directory): ``model.pt`` (the state dict, written with ``torch.save`` and read
 with ``torch.load(weights_only=True)``: no arbitrary unpickling) and ``config.json`` (architecture,
@@ -475,18 +477,30 @@ def _plot_losses(path: Path, train: list[float], val: list[float]) -> None:
 
 
 def train_vision_policy(demo_dir: str | os.PathLike, out_dir: str | os.PathLike,
-                        settings: TrainSettings = TrainSettings(), progress: bool = True) -> dict:
+                        settings: TrainSettings = TrainSettings(), progress: bool = True,
+                        candidate_every: int = 0) -> dict:
     """Train on the episodes in ``demo_dir`` and write the checkpoint to ``out_dir``; returns a
-    summary (out, episodes, samples, epochs, train_loss, val_loss, wall_s, loss_png)."""
+    summary (out, episodes, samples, epochs, train_loss, val_loss, wall_s, loss_png).
+    ``candidate_every`` (> 0): also write the weights *at* every ``candidate_every``-th epoch
+    and at the last (not the best-validation ones) as complete checkpoints
+    ``out_dir/candidates/epoch_NNN`` for closed-loop selection
+    (:mod:`fp_adapter.model_selection`); their ``training`` has the curves up to that epoch and
+    ``epochs_done``."""
     torch = _torch()
     from tqdm import tqdm
 
     from fp_adapter.demonstrations import list_episodes, load_episode, require_command_streams
     from fp_adapter.local_dataset import TARGETS
+    from fp_adapter.model_selection import candidate_dir, candidate_epochs, check_no_candidates
     from fp_adapter.seeds import episode_seeds
 
     s = settings
     t0 = time.perf_counter()
+    if candidate_every < 0:
+        raise ValueError(f"candidate_every must be >= 0, got {candidate_every}")
+    chosen_epochs = candidate_epochs(s.epochs, candidate_every) if candidate_every else []
+    if chosen_epochs:
+        check_no_candidates(out_dir)
     paths = list_episodes(demo_dir)
     if not paths:
         raise ValueError(f"{demo_dir}: no episode files (collect some with `fp-adapter collect`)")
@@ -532,9 +546,20 @@ def train_vision_policy(demo_dir: str | os.PathLike, out_dir: str | os.PathLike,
 
     train_curve, val_curve = [], []
     best, best_state = math.inf, None
+    n_params = int(sum(p.numel() for p in model.parameters()))
+
+    def extra(wall_s: float) -> dict:  # what config.json records besides the model
+        return {"action_targets": s.targets, "training": {
+            **{k: v for k, v in asdict(s).items()}, "demos": str(demo_dir),
+            "episodes": [p.name for p in paths], "demo_seeds": episode_seeds(paths),
+            "train_curve": train_curve, "val_curve": val_curve,
+            "samples": int(data["images"].shape[0]), "train_loss": round(train_curve[-1], 5),
+            "val_loss": round(min(val_curve), 5) if val_curve else None,
+            "wall_s": round(wall_s, 1), "params": n_params}}
+
     bar = tqdm(total=s.epochs * steps_per_epoch, desc="train-global", unit="step",
                disable=not progress)
-    for _ in range(s.epochs):
+    for epoch in range(1, s.epochs + 1):
         model.train()
         perm = rng.permutation(tr_idx)
         total, count = 0.0, 0
@@ -565,6 +590,12 @@ def train_vision_policy(demo_dir: str | os.PathLike, out_dir: str | os.PathLike,
             if val_curve[-1] < best:
                 best = val_curve[-1]
                 best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+        if epoch in chosen_epochs:
+            ex = extra(time.perf_counter() - t0)
+            ex["training"]["epochs_done"] = epoch
+            # these weights' own validation loss, not the best so far
+            ex["training"]["val_loss"] = round(val_curve[-1], 5) if val_curve else None
+            save_checkpoint(candidate_dir(out_dir, epoch), model, cfg, ex)
     bar.close()
     if best_state is not None:
         model.load_state_dict(best_state)
@@ -577,11 +608,6 @@ def train_vision_policy(demo_dir: str | os.PathLike, out_dir: str | os.PathLike,
                "train_loss": round(train_curve[-1], 5),
                "val_loss": round(min(val_curve), 5) if val_curve else None,
                "wall_s": round(time.perf_counter() - t0, 1), "loss_png": str(png),
-               "targets": s.targets,
-               "params": int(sum(p.numel() for p in model.parameters()))}
-    save_checkpoint(out, model, cfg, {"action_targets": s.targets, "training": {
-        **{k: v for k, v in asdict(s).items()}, "demos": str(demo_dir),
-        "episodes": [p.name for p in paths], "demo_seeds": episode_seeds(paths),
-        "train_curve": train_curve, "val_curve": val_curve,
-        **{k: summary[k] for k in ("samples", "train_loss", "val_loss", "wall_s", "params")}}})
+               "targets": s.targets, "params": n_params}
+    save_checkpoint(out, model, cfg, extra(summary["wall_s"]))
     return summary
