@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fp_adapter.spatial import matrix_to_quat, matrix_to_rotvec
+from fp_adapter.spatial import continuous_signs, matrix_to_quat_rows, matrix_to_rotvec
 
 __all__ = [
     "ActionChunk",
@@ -137,9 +137,7 @@ def validate_chunk(chunk: ActionChunk, workspace: tuple[tuple, tuple] | None = N
         raise ChunkError("malformed", f"quaternion norms {qn.min():.3f}..{qn.max():.3f} are not 1")
     poses[:, 3:] /= qn[:, None]
     # q and -q are one rotation: make the sign continuous so that interpolation takes the short way.
-    for i in range(1, n):
-        if poses[i, 3:] @ poses[i - 1, 3:] < 0.0:
-            poses[i, 3:] *= -1.0
+    continuous_signs(poses[:, 3:])
     if workspace is not None:
         lo, hi = np.asarray(workspace[0], float), np.asarray(workspace[1], float)
         if np.any(poses[:, :3] < lo) or np.any(poses[:, :3] > hi):
@@ -186,12 +184,9 @@ def matrices_to_quats(R: np.ndarray) -> np.ndarray:
     Ro = R[ok]
     q[ok] = np.stack([0.25 * s, (Ro[:, 2, 1] - Ro[:, 1, 2]) / s, (Ro[:, 0, 2] - Ro[:, 2, 0]) / s,
                       (Ro[:, 1, 0] - Ro[:, 0, 1]) / s], axis=1)
-    for i in np.nonzero(~ok)[0]:
-        q[i] = matrix_to_quat(R[i])
-    for i in range(1, q.shape[0]):
-        if q[i] @ q[i - 1] < 0.0:
-            q[i] = -q[i]
-    return q
+    if not ok.all():
+        q[~ok] = matrix_to_quat_rows(R[~ok])  # matrix_to_quat of each such row
+    return continuous_signs(q)
 
 
 def rotvecs_to_matrices(r: np.ndarray) -> np.ndarray:
@@ -221,41 +216,61 @@ def matrices_to_rotvecs(R: np.ndarray) -> np.ndarray:
     return out
 
 
-def _pchip_slopes(t: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """Shape-preserving (Fritsch-Carlson, as scipy's PCHIP) tangents of ``x`` (N, D) at ``t``:
-    zero at local extrema and plateaus, a weighted harmonic mean of the adjacent secants
-    elsewhere, the secant at the ends. Equal secants give that secant (linear data stay linear)."""
-    h = np.diff(t)[:, None]
-    d = np.diff(x, axis=0) / h
-    m = np.empty_like(x)
-    m[0], m[-1] = d[0], d[-1]
-    if x.shape[0] > 2:
-        dl, dr = d[:-1], d[1:]
-        hl, hr = h[:-1], h[1:]
-        w1, w2 = 2 * hr + hl, hr + 2 * hl
-        same = dl * dr > 0
-        with np.errstate(divide="ignore", invalid="ignore"):
-            hm = (w1 + w2) / (w1 / dl + w2 / dr)
-        m[1:-1] = np.where(same, hm, 0.0)
-    return m
+class _Hermite:
+    """Monotone cubic Hermite interpolation (no overshoot between waypoints: a chunk that stops
+    is not continued past its stop) from the knots ``t`` (N,) to the times ``tq``; calling it
+    with values ``x`` (N, D) at the knots returns them at ``tq``. The tangents are
+    shape-preserving (Fritsch-Carlson, as scipy's PCHIP): zero at local extrema and plateaus, a
+    weighted harmonic mean of the adjacent secants elsewhere, the secant at the ends; equal
+    secants give that secant (linear data stay linear). Everything that depends on the times
+    alone (intervals, tangent weights, Hermite basis) is computed once per instance, for every
+    value array interpolated on the same grid."""
+
+    def __init__(self, t: np.ndarray, tq: np.ndarray) -> None:
+        self.nq = tq.shape[0]
+        self.n = n = t.shape[0]
+        if n == 1:
+            return
+        h = np.diff(t)[:, None]
+        self.h = h
+        if n > 2:
+            hl, hr = h[:-1], h[1:]
+            self.w1, self.w2 = 2 * hr + hl, hr + 2 * hl
+            self.w12 = self.w1 + self.w2
+        i = np.clip(np.searchsorted(t, tq, side="right") - 1, 0, n - 2)
+        hi = t[i + 1] - t[i]
+        s = np.clip((tq - t[i]) / hi, 0.0, 1.0)[:, None]
+        hi = hi[:, None]
+        self.i = i
+        self.h00 = 2 * s**3 - 3 * s**2 + 1
+        self.h10h = (s**3 - 2 * s**2 + s) * hi
+        self.h01 = -2 * s**3 + 3 * s**2
+        self.h11h = (s**3 - s**2) * hi
+
+    def slopes(self, x: np.ndarray) -> np.ndarray:
+        """The tangents of ``x`` (N, D) at the knots."""
+        d = np.diff(x, axis=0) / self.h
+        m = np.empty_like(x)
+        m[0], m[-1] = d[0], d[-1]
+        if x.shape[0] > 2:
+            dl, dr = d[:-1], d[1:]
+            same = dl * dr > 0
+            with np.errstate(divide="ignore", invalid="ignore"):
+                hm = self.w12 / (self.w1 / dl + self.w2 / dr)
+            m[1:-1] = np.where(same, hm, 0.0)
+        return m
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        if self.n == 1:
+            return np.repeat(x, self.nq, axis=0)
+        m = self.slopes(x)
+        i = self.i
+        return self.h00 * x[i] + self.h10h * m[i] + self.h01 * x[i + 1] + self.h11h * m[i + 1]
 
 
 def _hermite(t: np.ndarray, x: np.ndarray, tq: np.ndarray) -> np.ndarray:
-    """Monotone cubic Hermite interpolation of ``x`` (N, D) at ``tq`` (no overshoot between
-    waypoints: a chunk that stops is not continued past its stop)."""
-    n = t.shape[0]
-    if n == 1:
-        return np.repeat(x, tq.shape[0], axis=0)
-    m = _pchip_slopes(t, x)
-    i = np.clip(np.searchsorted(t, tq, side="right") - 1, 0, n - 2)
-    h = t[i + 1] - t[i]
-    s = np.clip((tq - t[i]) / h, 0.0, 1.0)[:, None]
-    h = h[:, None]
-    h00 = 2 * s**3 - 3 * s**2 + 1
-    h10 = s**3 - 2 * s**2 + s
-    h01 = -2 * s**3 + 3 * s**2
-    h11 = s**3 - s**2
-    return h00 * x[i] + h10 * h * m[i] + h01 * x[i + 1] + h11 * h * m[i + 1]
+    """Monotone cubic Hermite interpolation of ``x`` (N, D) at ``tq`` (:class:`_Hermite`)."""
+    return _Hermite(t, tq)(x)
 
 
 def _slerp(t: np.ndarray, q: np.ndarray, tq: np.ndarray) -> np.ndarray:
@@ -295,12 +310,13 @@ def resample_to_grid(chunk: ActionChunk, dt: float, chunk_id: int = 0) -> GridCh
     else:
         tq = np.arange(n0, n1 + 1) * dt
         out = np.empty((tq.shape[0], 7))
-        out[:, :3] = _hermite(t, poses[:, :3], tq)
+        interp = _Hermite(t, tq)  # positions and rotation vectors share the time terms
+        out[:, :3] = interp(poses[:, :3])
         R = quats_to_matrices(poses[:, 3:])
         R0 = R[0]
         rv = matrices_to_rotvecs(R0.T @ R)
         if np.max(np.linalg.norm(rv, axis=1)) <= MAX_CHART_ANGLE:
-            Rq = R0 @ rotvecs_to_matrices(_hermite(t, rv, tq))
+            Rq = R0 @ rotvecs_to_matrices(interp(rv))
             out[:, 3:] = matrices_to_quats(Rq)
         else:
             out[:, 3:] = _slerp(t, poses[:, 3:], tq)

@@ -86,7 +86,7 @@ from fp_adapter.controller_kernels import (
     _spd_inverse,
 )
 from fp_adapter.robot_model import RobotModel
-from fp_adapter.spatial import pose7_split, quat_normalize, quat_to_matrix, rotvec_to_matrix
+from fp_adapter.spatial import quat_normalize, quat_to_matrix, rotvec_to_matrix
 
 __all__ = [
     "MotionForceCommand",
@@ -112,17 +112,44 @@ class ControllerFault(RuntimeError):
     """The controller is latched in a fault; see ``controller.fault`` and ``clear_fault()``."""
 
 
-def _vec(name: str, value, n: int) -> np.ndarray:
-    try:
-        a = np.array(value, dtype=float).reshape(-1)
-    except (TypeError, ValueError) as exc:
-        raise CommandRejected(f"{name}: not numeric ({value!r})") from exc
-    if a.shape != (n,):
-        raise CommandRejected(f"{name}: expected {n} values, got shape {np.shape(value)}")
-    if not np.all(np.isfinite(a)):
+def _vec(name: str, value, n: int, read_only: bool = True) -> np.ndarray:
+    """``value`` as a validated float64 (n,) copy, read-only unless ``read_only`` is False;
+    raises :class:`CommandRejected` naming ``name``."""
+    if type(value) is np.ndarray and value.dtype == np.float64 and value.shape == (n,):
+        a = value.copy()  # what np.array(value, dtype=float) makes of it, without the conversion
+    else:
+        try:
+            a = np.array(value, dtype=float).reshape(-1)
+        except (TypeError, ValueError) as exc:
+            raise CommandRejected(f"{name}: not numeric ({value!r})") from exc
+        if a.shape != (n,):
+            raise CommandRejected(f"{name}: expected {n} values, got shape {np.shape(value)}")
+    if not all(map(math.isfinite, a.tolist())):  # np.isfinite(a).all(), several times faster
         raise CommandRejected(f"{name}: non-finite value in {a.tolist()}")
-    a.setflags(write=False)
+    if read_only:
+        a.setflags(write=False)
     return a
+
+
+def _norm(v: np.ndarray) -> float:
+    """``np.linalg.norm`` of a 1-D float64 array without its dispatch: the same dot and sqrt."""
+    return math.sqrt(v.dot(v))
+
+
+def _pose7(value) -> np.ndarray:
+    """A command's validated pose target: finite, a quaternion of norm 1 (within 1e-3),
+    normalised to ``w >= 0``; a read-only copy."""
+    pose = _vec("pose", value, 7, read_only=False)
+    quat = pose[3:]
+    try:
+        q = quat_normalize(quat)
+    except ValueError as exc:
+        raise CommandRejected(f"pose: orientation {quat.tolist()} is not a quaternion") from exc
+    if abs(_norm(quat) - 1.0) > 1e-3:
+        raise CommandRejected(f"pose: quaternion norm {_norm(quat):.4f} is not 1")
+    pose[3:] = q
+    pose.setflags(write=False)
+    return pose
 
 
 @dataclass(frozen=True)
@@ -157,19 +184,10 @@ class MotionForceCommand:
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
-        pose = _vec("pose", self.pose, 7)
-        try:
-            q = quat_normalize(pose[3:])
-        except ValueError as exc:
-            raise CommandRejected(f"pose: orientation {pose[3:].tolist()} is not a quaternion") from exc
-        if abs(float(np.linalg.norm(pose[3:])) - 1.0) > 1e-3:
-            raise CommandRejected(f"pose: quaternion norm {np.linalg.norm(pose[3:]):.4f} is not 1")
-        pose = np.concatenate([pose[:3], q])
-        pose.setflags(write=False)
-        set_(self, "pose", pose)
+        set_(self, "pose", _pose7(self.pose))
         ff = _vec("force_frame", self.force_frame, 4)
-        if abs(float(np.linalg.norm(ff)) - 1.0) > 1e-3:
-            raise CommandRejected(f"force_frame: quaternion norm {np.linalg.norm(ff):.4f} is not 1")
+        if abs(_norm(ff) - 1.0) > 1e-3:
+            raise CommandRejected(f"force_frame: quaternion norm {_norm(ff):.4f} is not 1")
         ff = quat_normalize(ff)
         ff.setflags(write=False)
         set_(self, "force_frame", ff)
@@ -180,21 +198,35 @@ class MotionForceCommand:
         for name in ("wrench", "twist", "accel", "stiffness", "damping_ratio",
                      "max_contact_wrench"):
             set_(self, name, _vec(name, getattr(self, name), 6))
-        if np.any(self.stiffness < 0):
+        if (self.stiffness < 0).any():
             raise CommandRejected(f"stiffness: negative value in {self.stiffness.tolist()}")
-        if np.any(self.damping_ratio < 0):
+        if (self.damping_ratio < 0).any():
             raise CommandRejected(f"damping_ratio: negative value in {self.damping_ratio.tolist()}")
-        if np.any(self.max_contact_wrench <= 0):
+        if (self.max_contact_wrench <= 0).any():
             raise CommandRejected(
                 f"max_contact_wrench: must be > 0, got {self.max_contact_wrench.tolist()}")
         over = np.abs(self.wrench) > self.max_contact_wrench
-        if np.any(over & np.array(self.force_axes)):
+        if (over & np.array(self.force_axes)).any():
             raise CommandRejected(f"wrench: {self.wrench.tolist()} exceeds max_contact_wrench "
                                   f"{self.max_contact_wrench.tolist()} on a force axis")
         spd = _vec("max_force_axis_speed", self.max_force_axis_speed, 2)
-        if np.any(spd <= 0):
+        if (spd <= 0).any():
             raise CommandRejected(f"max_force_axis_speed: must be > 0, got {spd.tolist()}")
         set_(self, "max_force_axis_speed", (float(spd[0]), float(spd[1])))
+
+    def with_motion(self, pose, twist, accel) -> MotionForceCommand:
+        """The command ``MotionForceCommand(pose=pose, twist=twist, accel=accel, ...)`` with every
+        other field as this command was built with, without validating those again: they are
+        this command's own read-only arrays, shared (a streaming scheduler changes the pose
+        target and its feed-forward at every tick, the force settings far less often).
+        ``pose``, ``twist`` and ``accel`` are checked as the constructor checks them."""
+        cmd = object.__new__(type(self))
+        cmd.__dict__.update(self.__dict__)
+        set_ = object.__setattr__
+        set_(cmd, "pose", _pose7(pose))
+        set_(cmd, "twist", _vec("twist", twist, 6))
+        set_(cmd, "accel", _vec("accel", accel, 6))
+        return cmd
 
     @classmethod
     def hold(cls, p: np.ndarray, R: np.ndarray, **kw) -> MotionForceCommand:
@@ -307,6 +339,23 @@ _P_FIELDS = ((0, 12, "pose"), (12, 18, "twist"), (18, 24, "accel"), (24, 30, "st
              (96, 102, "max_force_axis_speed"))
 _CMD_ARRAYS = ("pose", "wrench", "force_frame", "twist", "accel", "stiffness", "damping_ratio",
                "max_contact_wrench")
+#: A command's settings: every field but the motion target (pose, twist, accel).
+_SETTINGS_ARRAYS = ("wrench", "force_frame", "stiffness", "damping_ratio", "max_contact_wrench")
+_SETTINGS_FIELDS = (*_SETTINGS_ARRAYS, "force_axes", "max_force_axis_speed")
+
+
+@dataclass
+class _InstalledSettings:
+    """The packing of the last fully installed command's settings (P[24:], the force frame's
+    ``T``, the selection ``S``) and, once computed, the map ``rel = T^T T`` between two commands
+    with those settings (and ``|rel|``)."""
+
+    cmd: MotionForceCommand
+    packed: np.ndarray
+    T: np.ndarray
+    S: np.ndarray
+    rel: np.ndarray | None = None
+    abs_rel: np.ndarray | None = None
 
 
 @njit(cache=True, fastmath=False)
@@ -463,6 +512,7 @@ class HybridForcePositionController:
         G[64] = s.dt
         G[65] = s.brake_fraction
         self._P = np.zeros(_P_LEN)
+        self._settings: _InstalledSettings | None = None
         self._Z = np.zeros(_Z_LEN)
         self._tau = np.zeros(7)
         self.cmd: MotionForceCommand | None = None
@@ -477,6 +527,7 @@ class HybridForcePositionController:
         self._started = False
         self._pending_hold = None
         self.cmd = None
+        self._settings = None
         self.fault = None
         if self.s.q_null is not None:
             self._G[42:49] = self.s.q_null
@@ -512,7 +563,12 @@ class HybridForcePositionController:
 
     def set_command(self, cmd: MotionForceCommand) -> None:
         """Accept ``cmd`` atomically, or raise (:class:`CommandRejected`, :class:`ControllerFault`)
-        and keep executing the previous one."""
+        and keep executing the previous one.
+
+        A command that carries the installed command's own settings arrays (a
+        :meth:`MotionForceCommand.with_motion` of it: the 1 kHz stream) has only its pose, twist
+        and acceleration checked and packed; its settings were checked when they were installed
+        and are read-only (one made writeable again takes the full checks)."""
         if self.fault is not None:
             self.rejected += 1
             raise ControllerFault(f"controller fault latched at t={self.fault.t:.3f}s "
@@ -520,13 +576,29 @@ class HybridForcePositionController:
         if not isinstance(cmd, MotionForceCommand):
             self.rejected += 1
             raise CommandRejected(f"expected a MotionForceCommand, got {type(cmd).__name__}")
+        shared = self._shares_settings(cmd)
         try:
-            self._check_finite(cmd)
-            self._check_limits(cmd)
+            if shared:
+                self._check_motion(cmd)
+            else:
+                self._check_finite(cmd)
+                self._check_limits(cmd)
         except CommandRejected:
             self.rejected += 1
             raise
-        self._install(cmd)
+        self._install(cmd, shared)
+
+    def _shares_settings(self, cmd: MotionForceCommand) -> bool:
+        """Whether ``cmd``'s settings (every field but pose, twist and accel) are the very
+        objects of the last fully installed command, its arrays still read-only."""
+        st = self._settings
+        if st is None:
+            return False
+        ref = st.cmd
+        for name in _SETTINGS_FIELDS:
+            if getattr(cmd, name) is not getattr(ref, name):
+                return False
+        return not any(getattr(cmd, name).flags.writeable for name in _SETTINGS_ARRAYS)
 
     @staticmethod
     def _check_finite(cmd: MotionForceCommand) -> None:
@@ -552,46 +624,82 @@ class HybridForcePositionController:
 
     def _check_limits(self, cmd: MotionForceCommand) -> None:
         lim = self.s.limits
-        p = cmd.pose[:3]
-        if np.any(p < lim.workspace_min) or np.any(p > lim.workspace_max):
-            raise CommandRejected(f"pose: position {p.round(4).tolist()} outside the workspace "
-                                  f"{lim.workspace_min}..{lim.workspace_max} m")
+        self._check_workspace(cmd)
         if np.any(cmd.stiffness > lim.max_stiffness):
             raise CommandRejected(f"stiffness: {cmd.stiffness.tolist()} above {lim.max_stiffness}")
         if np.any(cmd.max_contact_wrench > lim.max_wrench) or np.any(
                 np.abs(cmd.wrench) > lim.max_wrench):
             raise CommandRejected(f"wrench/max_contact_wrench: beyond the robot's {lim.max_wrench}")
         lin, ang = lim.max_speed
-        if (np.linalg.norm(cmd.twist[:3]) > lin or np.linalg.norm(cmd.twist[3:]) > ang
+        if (_norm(cmd.twist[:3]) > lin or _norm(cmd.twist[3:]) > ang
                 or cmd.max_force_axis_speed[0] > lin or cmd.max_force_axis_speed[1] > ang):
             raise CommandRejected(f"twist/max_force_axis_speed: above the robot's {lim.max_speed}")
 
-    def _install(self, cmd: MotionForceCommand) -> None:
-        RF = quat_to_matrix(cmd.force_frame)
-        T = np.zeros((6, 6))
-        T[:3, :3] = RF
-        T[3:, 3:] = RF
-        S = np.array(cmd.force_axes, dtype=float)
-        pd, Rd = pose7_split(cmd.pose)
+    def _check_workspace(self, cmd: MotionForceCommand) -> None:
+        lim = self.s.limits
+        x, y, z = cmd.pose[:3].tolist()
+        (x0, y0, z0), (x1, y1, z1) = lim.workspace_min, lim.workspace_max
+        if x < x0 or y < y0 or z < z0 or x > x1 or y > y1 or z > z1:
+            raise CommandRejected(f"pose: position {cmd.pose[:3].round(4).tolist()} outside the "
+                                  f"workspace {lim.workspace_min}..{lim.workspace_max} m")
+
+    def _check_motion(self, cmd: MotionForceCommand) -> None:
+        """:meth:`_check_finite` and :meth:`_check_limits` of the motion fields (pose, twist,
+        accel) alone, for a command whose settings are installed already. Arrays still
+        read-only since their validation are finite; one made writeable is checked again."""
+        if cmd.pose.flags.writeable or cmd.twist.flags.writeable or cmd.accel.flags.writeable:
+            self._check_finite(cmd)
+        self._check_workspace(cmd)
+        lin, ang = self.s.limits.max_speed
+        tw = cmd.twist
+        if _norm(tw[:3]) > lin or _norm(tw[3:]) > ang:
+            raise CommandRejected(f"twist/max_force_axis_speed: above the robot's "
+                                  f"{self.s.limits.max_speed}")
+
+    def _install(self, cmd: MotionForceCommand, shared: bool = False) -> None:
+        """Pack ``cmd`` into P and carry the force loop's state over (``shared``: ``cmd`` has
+        the settings of the last full install, :meth:`_shares_settings`, whose packing is
+        reused; the arithmetic is the same)."""
         P = np.empty(_P_LEN)
-        P[0:3] = pd
-        P[3:12] = Rd.reshape(-1)
+        if shared:
+            st = self._settings
+            T, S = st.T, st.S
+            P[24:] = st.packed
+        else:
+            RF = quat_to_matrix(cmd.force_frame)
+            T = np.zeros((6, 6))
+            T[:3, :3] = RF
+            T[3:, 3:] = RF
+            S = np.array(cmd.force_axes, dtype=float)
+            P[24:30] = cmd.stiffness
+            P[30:36] = 2.0 * cmd.damping_ratio
+            P[36:72] = T.reshape(-1)
+            P[72:78] = S
+            P[78:84] = cmd.wrench * S
+            P[84:90] = cmd.max_contact_wrench
+            P[90:96] = cmd.max_contact_wrench * self.s.fault_ratio
+            P[96:102] = [cmd.max_force_axis_speed[0]] * 3 + [cmd.max_force_axis_speed[1]] * 3
+        pose = cmd.pose  # validated at construction: a (7,) float array
+        P[0:3] = pose[:3]
+        P[3:12] = quat_to_matrix(pose[3:]).reshape(-1)
         P[12:18] = cmd.twist
         P[18:24] = cmd.accel
-        P[24:30] = cmd.stiffness
-        P[30:36] = 2.0 * cmd.damping_ratio
-        P[36:72] = T.reshape(-1)
-        P[72:78] = S
-        P[78:84] = cmd.wrench * S
-        P[84:90] = cmd.max_contact_wrench
-        P[90:96] = cmd.max_contact_wrench * self.s.fault_ratio
-        P[96:102] = [cmd.max_force_axis_speed[0]] * 3 + [cmd.max_force_axis_speed[1]] * 3
         Z = self._Z
         if self.cmd is None:
             # First command: force axes start from the measured wrench.
             Z[6:12] = np.where(S > 0, T.T @ Z[0:6], 0.0)
             Z[12:18] = 0.0
             Z[18:24] = 0.0
+        elif shared:
+            # The same frame and axes as before: what the branch below computes when no axis is
+            # newly force-controlled, with its frame-to-frame map (identity up to rounding) kept.
+            if st.rel is None:
+                st.rel = T.T @ self._P[36:72].reshape(6, 6)
+                st.abs_rel = np.abs(st.rel)
+            rel = st.rel
+            Z[6:12] = (rel @ (Z[6:12] * S)) * S
+            Z[12:18] = (rel @ (Z[12:18] * S)) * S
+            Z[18:24] = st.abs_rel @ Z[18:24] > 0.5
         else:
             # The force frame may rotate from one command to the next (the interaction frame is
             # re-estimated at 50 Hz): carry reference and integral over in the new axes; an axis
@@ -604,6 +712,8 @@ class HybridForcePositionController:
             Z[18:24] = np.where(newly, 0.0, np.abs(rel) @ Z[18:24] > 0.5)
         self._P = P
         self.cmd = cmd
+        if not shared:
+            self._settings = _InstalledSettings(cmd, P[24:].copy(), T, S)
 
     def advance_target(self, dt: float) -> None:
         """First-order hold between streamed commands: move the installed pose target along the

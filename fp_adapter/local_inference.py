@@ -50,7 +50,7 @@ from fp_adapter.local_dataset import (
     proprio_features,
     rot6d_to_matrices,
 )
-from fp_adapter.local_policy import LocalPolicyNet, WristEncoder
+from fp_adapter.local_policy import LocalPolicyNet, PhiConditioning, WristEncoder
 from fp_adapter.scheduler import LocalAction, Observation
 from fp_adapter.spatial import matrix_to_quat
 
@@ -124,6 +124,7 @@ class LocalForcePolicy:
         self._hist: collections.deque = collections.deque()
         self._key: tuple[float, bytes] | None = None
         self._z_vis: torch.Tensor | None = None
+        self._cond: tuple[bytes, PhiConditioning, list] | None = None
         self.vision_updates = 0
         self.calls = 0
         self.wrench_clips = 0
@@ -154,13 +155,22 @@ class LocalForcePolicy:
                              f"{self.cfg.phi_dim} (a different global policy or phi source)")
         return phi
 
-    def _vision_embedding(self, obs: Observation, phi: np.ndarray) -> torch.Tensor:
+    def _condition(self, phi: np.ndarray, phi_key: bytes) -> tuple[PhiConditioning, list]:
+        """What the network computes from phi alone (whose bytes are ``phi_key``): its
+        :class:`~fp_adapter.local_policy.PhiConditioning` and the wrist encoder's FiLM terms,
+        recomputed only when phi changes (with each global chunk)."""
+        if self._cond is None or self._cond[0] != phi_key:
+            cond = self.net.condition(torch.from_numpy(phi)[None])
+            self._cond = (phi_key, cond, self._vision.film_terms(cond.phi_n))
+        return self._cond[1], self._cond[2]
+
+    def _vision_embedding(self, obs: Observation, phi_key: bytes, cond: PhiConditioning,
+                          film: list) -> torch.Tensor:
         t_img, rgb = wrist_frame(obs.extra, self.camera)
-        key = (t_img, phi.tobytes())
+        key = (t_img, phi_key)
         if self._z_vis is None or key != self._key:
             img = torch.from_numpy(prepare_image(rgb, self.cfg.image_size))[None]
-            phi_t = torch.from_numpy(phi)[None]
-            self._z_vis = self._vision(self.net.image_input(img), self.net.norm_input("phi", phi_t))
+            self._z_vis = self._vision(self.net.image_input(img), cond.phi_n, film)
             self._key = key
             self.vision_updates += 1
         return self._z_vis
@@ -171,10 +181,13 @@ class LocalForcePolicy:
         self.calls += 1
         stream = self._push(obs)
         phi = self._phi(obs)
-        z_vis = self._vision_embedding(obs, phi)
+        phi_key = phi.tobytes()
+        cond, film = self._condition(phi, phi_key)
+        z_vis = self._vision_embedding(obs, phi_key, cond, film)
         cfg = self.cfg
         pro = proprio_features(stream, np.array([float(obs.t)]), cfg.history, cfg.dt)
-        out = self.net.predict_from(z_vis, torch.from_numpy(pro), torch.from_numpy(phi)[None])
+        out = self.net.predict_from(z_vis, torch.from_numpy(pro), torch.from_numpy(phi)[None],
+                                    cond)
         acts = out["actions"][0].numpy().astype(float)
         deltas = np.concatenate([acts[:, :3], matrices_to_quats(rot6d_to_matrices(acts[:, 3:]))],
                                 axis=1)

@@ -33,6 +33,7 @@ Architecture:
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, fields
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F  # noqa: N812 (the torch idiom)
@@ -43,6 +44,7 @@ __all__ = [
     "LocalPolicyNet",
     "LossWeights",
     "FiLM",
+    "PhiConditioning",
     "WristEncoder",
     "ProprioEncoder",
     "GatedFusion",
@@ -219,15 +221,31 @@ class WristEncoder(nn.Module):
         self.film = FiLM(cfg.phi_dim, sum(self.channels))
         self.proj = nn.Linear(w[-1], cfg.embed_dim)
 
-    def forward(self, image: torch.Tensor, phi: torch.Tensor) -> torch.Tensor:
-        """``image`` (B, 3, H, W) float in [-0.5, 0.5]; ``phi`` normalised (B, phi_dim)."""
-        gamma, beta = self.film.params(phi)
+    def forward(self, image: torch.Tensor, phi: torch.Tensor,
+                film: list[tuple[torch.Tensor, torch.Tensor]] | None = None) -> torch.Tensor:
+        """``image`` (B, 3, H, W) float in [-0.5, 0.5]; ``phi`` normalised (B, phi_dim).
+        ``film``: :meth:`film_terms` of that phi, computed before (the same values)."""
         x = self.stem(image)
+        if film is not None:
+            for blk, (scale, shift) in zip(self.blocks, film, strict=True):
+                x = blk(x) * scale + shift
+            return self.proj(x.mean(dim=(2, 3)))
+        gamma, beta = self.film.params(phi)
         k = 0
         for blk, c in zip(self.blocks, self.channels, strict=True):
             x = FiLM.apply(blk(x), gamma[:, k:k + c], beta[:, k:k + c])
             k += c
         return self.proj(x.mean(dim=(2, 3)))
+
+    def film_terms(self, phi: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """Per block, the ``(1 + gamma, beta)`` of normalised ``phi`` shaped (B, C, 1, 1): what
+        :meth:`FiLM.apply` multiplies and adds (an image stream recomputes it only per phi)."""
+        gamma, beta = self.film.params(phi)
+        out, k = [], 0
+        for c in self.channels:
+            out.append((1.0 + gamma[:, k:k + c][:, :, None, None], beta[:, k:k + c][:, :, None, None]))
+            k += c
+        return out
 
 
 class ProprioEncoder(nn.Module):
@@ -242,12 +260,19 @@ class ProprioEncoder(nn.Module):
         self.out = nn.Linear(h, cfg.embed_dim)
         self.film_out = FiLM(cfg.phi_dim, cfg.embed_dim)
 
-    def forward(self, seq: torch.Tensor, phi: torch.Tensor) -> torch.Tensor:
-        """``seq`` (B, T_o, P), ``phi`` (B, phi_dim), both normalised -> (B, embed_dim)."""
-        g, b = self.film_in.params(phi)
-        x = F.relu(self.inp(seq) * (1.0 + g[:, None, :]) + b[:, None, :])
+    def forward(self, seq: torch.Tensor, phi: torch.Tensor,
+                film: PhiConditioning | None = None) -> torch.Tensor:
+        """``seq`` (B, T_o, P), ``phi`` (B, phi_dim), both normalised -> (B, embed_dim).
+        ``film``: the FiLM parameters of ``phi`` computed before (:meth:`LocalPolicyNet.condition`;
+        the same values)."""
+        if film is None:
+            g, b = self.film_in.params(phi)
+            x = F.relu(self.inp(seq) * (1.0 + g[:, None, :]) + b[:, None, :])
+            _, h_last = self.gru(x)
+            return self.film_out(self.out(h_last[-1]), phi)
+        x = F.relu(self.inp(seq) * film.in_scale + film.in_shift)
         _, h_last = self.gru(x)
-        return self.film_out(self.out(h_last[-1]), phi)
+        return self.out(h_last[-1]) * film.out_scale + film.out_shift
 
 
 class GatedFusion(nn.Module):
@@ -260,10 +285,12 @@ class GatedFusion(nn.Module):
         self.gate = nn.Linear(3 * d, 3 * d)
         self.d = d
 
-    def forward(self, z_vis: torch.Tensor, z_prop: torch.Tensor,
-                phi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """-> ``(z_fused (B, d), gates (B, 3, d))``; the gates sum to 1 over the modalities."""
-        z_glob = self.proj_phi(phi)
+    def forward(self, z_vis: torch.Tensor, z_prop: torch.Tensor, phi: torch.Tensor,
+                z_glob: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """-> ``(z_fused (B, d), gates (B, 3, d))``; the gates sum to 1 over the modalities.
+        ``z_glob``: ``proj_phi(phi)`` computed before (the same values)."""
+        if z_glob is None:
+            z_glob = self.proj_phi(phi)
         z = torch.stack([z_vis, z_prop, z_glob], dim=1)
         a = torch.softmax(self.gate(z.flatten(1)).view(-1, 3, self.d), dim=1)
         return (a * z).sum(dim=1), a
@@ -350,6 +377,21 @@ def rot6d_to_matrix(r6: torch.Tensor) -> torch.Tensor:
 
 
 # -- the network --------------------------------------------------------------------------------
+class PhiConditioning(NamedTuple):
+    """What the per-step network computes from ``phi`` alone (:meth:`LocalPolicyNet.condition`):
+    ``phi_n`` normalised (B, phi_dim); the FiLM terms ``1 + gamma`` and ``beta`` of the
+    proprioception encoder's input projection (``in_scale``, ``in_shift``: (B, 1, H)) and output
+    projection (``out_scale``, ``out_shift``: (B, embed)); the fusion's projected ``z_glob``.
+    phi changes with each global chunk: a 50 Hz caller computes this once per phi."""
+
+    phi_n: torch.Tensor
+    in_scale: torch.Tensor
+    in_shift: torch.Tensor
+    out_scale: torch.Tensor
+    out_shift: torch.Tensor
+    z_glob: torch.Tensor
+
+
 class LocalPolicyNet(nn.Module):
     """The whole local policy; see the module docstring. Normalisation statistics are buffers
     ``<name>_mean`` / ``<name>_std`` for ``name`` in :data:`STAT_NAMES` (identity until
@@ -407,12 +449,24 @@ class LocalPolicyNet(nn.Module):
         part a real-time caller recomputes only when a new frame (or a new phi) arrives."""
         return self.vision(self.image_input(image), self.norm_input("phi", phi))
 
-    def fuse(self, z_vis: torch.Tensor, proprio: torch.Tensor,
-             phi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(z_fused, gates)`` from ``z_vis`` and raw history (B, T_o, P) and phi."""
+    def condition(self, phi: torch.Tensor) -> PhiConditioning:
+        """The :class:`PhiConditioning` of raw ``phi`` (B, phi_dim)."""
         phi_n = self.norm_input("phi", phi)
-        z_prop = self.proprio(self.norm_input("proprio", proprio), phi_n)
-        return self.fusion(z_vis, z_prop, phi_n)
+        g_in, b_in = self.proprio.film_in.params(phi_n)
+        g_out, b_out = self.proprio.film_out.params(phi_n)
+        return PhiConditioning(phi_n, 1.0 + g_in[:, None, :], b_in[:, None, :], 1.0 + g_out, b_out,
+                               self.fusion.proj_phi(phi_n))
+
+    def fuse(self, z_vis: torch.Tensor, proprio: torch.Tensor, phi: torch.Tensor,
+             cond: PhiConditioning | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(z_fused, gates)`` from ``z_vis`` and raw history (B, T_o, P) and phi; ``cond``:
+        :meth:`condition` of that phi, computed before (the same values)."""
+        if cond is None:
+            phi_n = self.norm_input("phi", phi)
+            z_prop = self.proprio(self.norm_input("proprio", proprio), phi_n)
+            return self.fusion(z_vis, z_prop, phi_n)
+        z_prop = self.proprio(self.norm_input("proprio", proprio), cond.phi_n, cond)
+        return self.fusion(z_vis, z_prop, cond.phi_n, cond.z_glob)
 
     def forward(self, image: torch.Tensor, proprio: torch.Tensor,
                 phi: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -423,12 +477,13 @@ class LocalPolicyNet(nn.Module):
         out["gates"] = gates
         return out
 
-    def predict_from(self, z_vis: torch.Tensor, proprio: torch.Tensor,
-                     phi: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Physical predictions from a (cached) ``z_vis``: ``frame_R`` (B, 3, 3) relative to
-        the TCP, ``frame_pos`` (B, 3) m in TCP axes, ``wrench`` (B, 6) IF axes, ``mask_prob``
-        (B, 6), ``actions`` (B, T_a, 9) relative poses, ``gates`` (B, 3, embed)."""
-        z, gates = self.fuse(z_vis, proprio, phi)
+    def predict_from(self, z_vis: torch.Tensor, proprio: torch.Tensor, phi: torch.Tensor,
+                     cond: PhiConditioning | None = None) -> dict[str, torch.Tensor]:
+        """Physical predictions from a (cached) ``z_vis`` (and ``cond``, :meth:`condition`):
+        ``frame_R`` (B, 3, 3) relative to the TCP, ``frame_pos`` (B, 3) m in TCP axes,
+        ``wrench`` (B, 6) IF axes, ``mask_prob`` (B, 6), ``actions`` (B, T_a, 9) relative poses,
+        ``gates`` (B, 3, embed)."""
+        z, gates = self.fuse(z_vis, proprio, phi, cond)
         s = self.structure(z)
         cfg = self.cfg
         acts = self.action.infer(z).view(-1, cfg.horizon, cfg.action_dim)

@@ -48,6 +48,7 @@ __all__ = [
 
 _I3 = np.eye(3)
 _I3.setflags(write=False)  # a shared constant: each use builds a new array
+_RUNNING = (Result.Working, Result.Finished)  # what ruckig returns while it has a trajectory
 
 
 @dataclass(frozen=True)
@@ -112,6 +113,23 @@ def right_jacobian_inverse(r: np.ndarray) -> np.ndarray:
         return _I3 + 0.5 * K + (1.0 / 12.0) * K @ K
     t = math.sqrt(t2)
     return _I3 + 0.5 * K + (1.0 / t2 - (1.0 + math.cos(t)) / (2.0 * t * math.sin(t))) * K @ K
+
+
+def _exp_and_right_jacobian(r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(rotvec_to_matrix(r), right_jacobian(r))`` of a float64 (3,) rotation vector, computed
+    together: the two share the skew matrix, the squared norm and the sine and cosine, so this
+    is the same arithmetic on the same values with half the small-array overhead (the planner
+    needs both at every 1 kHz tick)."""
+    t2 = float(r @ r)
+    K = skew(r)
+    th = math.sqrt(t2)
+    if th < 1e-8:  # then t2 < 1e-16: both series
+        return _I3 + K + 0.5 * K @ K, _I3 - 0.5 * K + (1.0 / 6.0) * K @ K
+    s, c = math.sin(th), math.cos(th)
+    R = _I3 + s / th * K + (1.0 - c) / (th * th) * K @ K
+    if t2 < 1e-10:
+        return R, _I3 - 0.5 * K + (1.0 / 6.0) * K @ K
+    return R, _I3 - (1.0 - c) / t2 * K + (th - s) / (t2 * th) * K @ K
 
 
 def _clip_norm(x: np.ndarray, limit: np.ndarray, frac: float) -> np.ndarray:
@@ -235,7 +253,7 @@ class RuckigPlanner:
         xd[3:] = _clip_norm(Jinv @ (RT.T @ np.asarray(twist[3:], float)), self._vmax[3:], 0.9)
         xdd[:3] = _clip_norm(np.asarray(accel[:3], float), self._amax[:3], 0.5)
         xdd[3:] = _clip_norm(Jinv @ (RT.T @ np.asarray(accel[3:], float)), self._amax[3:], 0.5)
-        return np.r_[np.asarray(p, dtype=float), rT], xd, xdd
+        return np.concatenate((np.asarray(p, dtype=float), rT)), xd, xdd
 
     def project(self, P_lin: np.ndarray, P_ang: np.ndarray, p_meas: np.ndarray,
                 R_meas: np.ndarray, twist_meas: np.ndarray) -> None:
@@ -260,24 +278,22 @@ class RuckigPlanner:
             res = self._otg.update(self._inp, self._out)
         except (RuckigError, RuntimeError):
             res = Result.Error
-        if res not in (Result.Working, Result.Finished):
+        if res not in _RUNNING:
             self.failures += 1
             self._brake()
             res = self._otg.update(self._inp, self._out)
         out = self._out
         x, xd, xdd = out.new_position, out.new_velocity, out.new_acceleration
         out.pass_to_input(self._inp)
-        r = np.array(x[3:])
-        Jr = right_jacobian(r)
+        Rr, Jr = _exp_and_right_jacobian(np.array(x[3:]))
         self.p = np.array(x[:3])
-        self.R = self._Ra @ rotvec_to_matrix(r)
+        self.R = R = self._Ra @ Rr
         self.v = np.array(xd[:3])
-        self.w = self.R @ (Jr @ np.array(xd[3:]))
+        self.w = R @ (Jr @ np.array(xd[3:]))
         self.a = np.array(xdd[:3])
-        self.al = self.R @ (Jr @ np.array(xdd[3:]))
-        return PlannerSample(np.concatenate([self.p, matrix_to_quat(self.R)]),
-                             np.concatenate([self.v, self.w]), np.concatenate([self.a, self.al]),
-                             self.R)
+        self.al = R @ (Jr @ np.array(xdd[3:]))
+        return PlannerSample(np.concatenate((self.p, matrix_to_quat(R))),
+                             np.concatenate((self.v, self.w)), np.concatenate((self.a, self.al)), R)
 
     def _brake(self) -> None:
         """Target: rest at the current position (always feasible from a state within limits)."""

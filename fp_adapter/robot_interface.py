@@ -108,8 +108,8 @@ class SimRobot:
     def wait(self) -> None:
         env = self.env
         env._tick()
-        f = env.state.wrench
-        n = math.sqrt(float(f[0] * f[0] + f[1] * f[1] + f[2] * f[2]))
+        fx, fy, fz = env.state.wrench[:3].tolist()  # Python floats: the same arithmetic
+        n = math.sqrt(fx * fx + fy * fy + fz * fz)
         if n > self.max_force_n:
             self.max_force_n = n
         self._k += 1

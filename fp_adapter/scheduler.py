@@ -82,10 +82,13 @@ from fp_adapter.hybrid_controller import (
 from fp_adapter.planning import PlannerLimits, make_planner, retime_path
 from fp_adapter.router import LOCAL, Router, RouterConfig
 from fp_adapter.spatial import (
+    continuous_signs,
     matrix_to_quat,
     quat_multiply,
+    quat_multiply_rows,
     quat_normalize,
     quat_to_matrix,
+    quat_to_matrix_rows,
     rotation_angle,
 )
 
@@ -160,8 +163,7 @@ class LocalAction:
         d = np.asarray(deltas, float)
         poses = np.empty((d.shape[0], 7))
         poses[:, :3] = p0 + d[:, :3] @ R0.T
-        for i in range(d.shape[0]):
-            poses[i, 3:] = quat_multiply(q0, d[i, 3:])
+        poses[:, 3:] = quat_multiply_rows(q0, d[:, 3:])
         return LocalAction(t_obs, np.asarray(frame, float), np.asarray(mask_prob, float),
                            np.asarray(wrench, float),
                            ActionChunk(t=np.asarray(t, float), poses=poses, t_obs=t_obs,
@@ -383,6 +385,8 @@ class Scheduler:
         self._holding = False
         self._gripper = math.nan
         self._last_cmd: MotionForceCommand | None = None
+        # what _last_cmd was built from (the arrays are replaced, never changed in place)
+        self._cmd_settings: tuple = (None, None, None)
         self._t = -math.inf
         self._t_step = -math.inf
 
@@ -609,8 +613,16 @@ class Scheduler:
             self._next_hist += 1.0 / c.history_hz
         force = self._force_axes
         try:
-            cmd = MotionForceCommand(pose=s.pose, twist=s.twist, accel=s.accel, wrench=self._wrench,
-                                     force_frame=self._force_quat, force_axes=force, **self._cmd_kw)
+            wrench, quat, last = self._wrench, self._force_quat, self._cmd_settings
+            base = self._last_cmd
+            if base is not None and wrench is last[0] and quat is last[1] and force is last[2]:
+                # The force settings of the last command: only the motion target is new.
+                cmd = base.with_motion(s.pose, s.twist, s.accel)
+            else:
+                cmd = MotionForceCommand(pose=s.pose, twist=s.twist, accel=s.accel,
+                                         wrench=self._wrench, force_frame=self._force_quat,
+                                         force_axes=force, **self._cmd_kw)
+                self._cmd_settings = (wrench, quat, force)
             self._last_cmd = cmd
         except CommandRejected as exc:
             self._count("command_errors")
@@ -632,9 +644,7 @@ class Scheduler:
         n, i = self._hist_n, self._hist_i
         idx = (np.arange(i - n, i)) % self._n_hist
         p = self._hist_p[idx].copy()
-        for k in range(1, n):  # sign-continuous quaternions for the DTW angle term
-            if p[k, 3:] @ p[k - 1, 3:] < 0:
-                p[k, 3:] *= -1.0
+        continuous_signs(p[:, 3:])  # sign-continuous quaternions for the DTW angle term
         return self._hist_t[idx].copy(), p
 
     def _consumed_since(self, t_obs: float) -> int:
@@ -644,8 +654,8 @@ class Scheduler:
     def _context(self, g: float, t_obs: float) -> MergeContext:
         ht, hp = self.history()
         if ht.shape[0] and self._t_step - ht[-1] > 1e-9:  # end at the current planned state
-            ht = np.r_[ht, self._t_step]
-            cur = np.r_[self.planner.p, matrix_to_quat(self.planner.R)]
+            ht = np.concatenate((ht, [self._t_step]))
+            cur = np.concatenate((self.planner.p, matrix_to_quat(self.planner.R)))
             if hp.shape[0] and cur[3:] @ hp[-1, 3:] < 0:
                 cur[3:] *= -1.0
             hp = np.vstack([hp, cur])
@@ -747,7 +757,7 @@ class Scheduler:
             return
         self._holding = False
         sl = q.upcoming(max(c.lookahead, 1))
-        R = np.array([quat_to_matrix(x) for x in q.poses[sl, 3:]])
+        R = quat_to_matrix_rows(q.poses[sl, 3:])
         self.planner.set_targets(q.poses[sl, :3], R, np.hstack([q.v[sl], q.w[sl]]),
                                  np.hstack([q.a[sl], q.alpha[sl]]))
         self._src = (q.source, q.t_obs)

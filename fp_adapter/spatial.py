@@ -23,9 +23,15 @@ __all__ = [
     "quat_normalize",
     "quat_to_matrix",
     "matrix_to_quat",
+    "row_dots",
+    "continuous_signs",
+    "unit_quats",
+    "quat_to_matrix_rows",
+    "matrix_to_quat_rows",
     "quat_from_xyzw",
     "quat_to_xyzw",
     "quat_multiply",
+    "quat_multiply_rows",
     "quat_conjugate",
     "axis_angle_to_matrix",
     "rotvec_to_matrix",
@@ -51,25 +57,36 @@ def quat_normalize(q: np.ndarray) -> np.ndarray:
     Raises ``ValueError`` for a zero or non-finite quaternion: a silent identity would hide a bug.
     """
     q = np.asarray(q, dtype=float)
-    # np.linalg.norm(q) without its dispatch overhead: the same ravel and dot, so the same bits.
+    if q.shape != (4,):
+        raise ValueError(f"invalid quaternion {q!r}: need 4 finite values with non-zero norm")
+    return np.array(_unit_quat(q))
+
+
+def _unit_quat(q: np.ndarray) -> tuple[float, float, float, float]:
+    """The components of ``q`` (a float64 (4,) array) divided by its norm, negated if ``w < 0``:
+    what ``quat_normalize`` returns, as Python floats (the same IEEE divisions and negations,
+    without numpy's per-call overhead; the norm is ``np.linalg.norm``'s own ravel, dot and
+    sqrt, so the same bits)."""
     flat = q.ravel(order="K")
     n = math.sqrt(flat.dot(flat))
-    if q.shape != (4,) or not math.isfinite(n) or n < 1e-12:
+    if not math.isfinite(n) or n < 1e-12:
         raise ValueError(f"invalid quaternion {q!r}: need 4 finite values with non-zero norm")
-    q = q / n
-    return -q if q[0] < 0.0 else q
+    w, x, y, z = q.tolist()  # (flat is in memory order: reversed for a negative stride)
+    w, x, y, z = w / n, x / n, y / n, z / n
+    return (-w, -x, -y, -z) if w < 0.0 else (w, x, y, z)
 
 
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:
     """Rotation matrix of a unit quaternion ``[w, x, y, z]`` (normalised first)."""
-    w, x, y, z = quat_normalize(q).tolist()  # Python floats: the same IEEE arithmetic, faster
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
+    q = np.asarray(q, dtype=float)
+    if q.shape != (4,):
+        quat_normalize(q)  # raises, naming the value
+    w, x, y, z = _unit_quat(q)  # Python floats: the same IEEE arithmetic, faster
+    return np.array((  # one flat array, reshaped: the same values as nested lists, faster
+        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+    )).reshape(3, 3)
 
 
 def matrix_to_quat(R: np.ndarray) -> np.ndarray:
@@ -82,17 +99,17 @@ def matrix_to_quat(R: np.ndarray) -> np.ndarray:
     tr = r00 + r11 + r22
     if tr > 0.0:
         s = 2.0 * math.sqrt(tr + 1.0)
-        q = [0.25 * s, (r21 - r12) / s, (r02 - r20) / s, (r10 - r01) / s]
+        q = (0.25 * s, (r21 - r12) / s, (r02 - r20) / s, (r10 - r01) / s)
     elif r00 > r11 and r00 > r22:
         s = 2.0 * math.sqrt(1.0 + r00 - r11 - r22)
-        q = [(r21 - r12) / s, 0.25 * s, (r01 + r10) / s, (r02 + r20) / s]
+        q = ((r21 - r12) / s, 0.25 * s, (r01 + r10) / s, (r02 + r20) / s)
     elif r11 > r22:
         s = 2.0 * math.sqrt(1.0 + r11 - r00 - r22)
-        q = [(r02 - r20) / s, (r01 + r10) / s, 0.25 * s, (r12 + r21) / s]
+        q = ((r02 - r20) / s, (r01 + r10) / s, 0.25 * s, (r12 + r21) / s)
     else:
         s = 2.0 * math.sqrt(1.0 + r22 - r00 - r11)
-        q = [(r10 - r01) / s, (r02 + r20) / s, (r12 + r21) / s, 0.25 * s]
-    return quat_normalize(np.array(q))
+        q = ((r10 - r01) / s, (r02 + r20) / s, (r12 + r21) / s, 0.25 * s)
+    return np.array(_unit_quat(np.array(q)))
 
 
 def _matrix_to_quat_indexed(R: np.ndarray) -> np.ndarray:
@@ -111,6 +128,95 @@ def _matrix_to_quat_indexed(R: np.ndarray) -> np.ndarray:
         s = 2.0 * math.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1])
         q = [(R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s]
     return quat_normalize(np.array(q))
+
+
+def row_dots(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``[a[i] @ b[i] for i in range(N)]`` of two (N, K) float64 arrays in one call: numpy's
+    matmul takes each stacked (1, K) @ (K, 1) product through the same dot routine as the 1-D
+    ``a[i] @ b[i]`` (BLAS ddot on the same rows), so the same bits, without the Python loop."""
+    return np.matmul(a[:, None, :], b[:, :, None])[:, 0, 0]
+
+
+def continuous_signs(q: np.ndarray) -> np.ndarray:
+    """Negate rows of the quaternions ``q`` (N, 4) in place so that each has a non-negative dot
+    product with the row before it, and return ``q``: what
+    ``for i in range(1, N): if q[i] @ q[i - 1] < 0: q[i] = -q[i]`` does, with the dots of the
+    rows as given taken in one call (:func:`row_dots`; negating a row negates its dot exactly,
+    so each test sees the same value)."""
+    if q.shape[0] < 2:
+        return q
+    flip, s = [], 1.0
+    for i, d in enumerate(row_dots(q[1:], q[:-1]).tolist(), start=1):
+        s = -1.0 if s * d < 0.0 else 1.0
+        if s < 0.0:
+            flip.append(i)
+    if flip:
+        q[flip] = -q[flip]
+    return q
+
+
+def unit_quats(q: np.ndarray) -> np.ndarray:
+    """``[quat_normalize(r) for r in q]`` of (N, 4) quaternions as one (N, 4) array: the same
+    per-row norm (:func:`row_dots`), divisions and negations. Raises ``ValueError`` as
+    :func:`quat_normalize` does."""
+    q = np.asarray(q, dtype=float)
+    n = np.sqrt(row_dots(q, q))
+    if not (np.isfinite(n).all() and (n >= 1e-12).all()):
+        for r in q:
+            quat_normalize(r)  # raises, naming the quaternion
+    u = q / n[:, None]
+    return np.where(u[:, :1] < 0.0, -u, u)
+
+
+def quat_to_matrix_rows(q: np.ndarray) -> np.ndarray:
+    """``np.array([quat_to_matrix(r) for r in q])`` of (N, 4) quaternions: (N, 3, 3), the same
+    arithmetic element by element."""
+    u = unit_quats(q)
+    w, x, y, z = u[:, 0], u[:, 1], u[:, 2], u[:, 3]
+    R = np.empty((u.shape[0], 3, 3))
+    R[:, 0, 0] = 1 - 2 * (y * y + z * z)
+    R[:, 0, 1] = 2 * (x * y - w * z)
+    R[:, 0, 2] = 2 * (x * z + w * y)
+    R[:, 1, 0] = 2 * (x * y + w * z)
+    R[:, 1, 1] = 1 - 2 * (x * x + z * z)
+    R[:, 1, 2] = 2 * (y * z - w * x)
+    R[:, 2, 0] = 2 * (x * z - w * y)
+    R[:, 2, 1] = 2 * (y * z + w * x)
+    R[:, 2, 2] = 1 - 2 * (x * x + y * y)
+    return R
+
+
+def matrix_to_quat_rows(R: np.ndarray) -> np.ndarray:
+    """``np.array([matrix_to_quat(r) for r in R])`` of (N, 3, 3) rotations: each row takes the
+    branch of Shepperd's method it takes there, with the same arithmetic element by element and
+    the same normalisation (:func:`unit_quats`)."""
+    R = np.asarray(R, dtype=float)
+    q = np.empty((R.shape[0], 4))
+    r00, r01, r02 = R[:, 0, 0], R[:, 0, 1], R[:, 0, 2]
+    r10, r11, r12 = R[:, 1, 0], R[:, 1, 1], R[:, 1, 2]
+    r20, r21, r22 = R[:, 2, 0], R[:, 2, 1], R[:, 2, 2]
+    tr = r00 + r11 + r22
+    b0 = tr > 0.0
+    b1 = ~b0 & (r00 > r11) & (r00 > r22)
+    b2 = ~b0 & ~b1 & (r11 > r22)
+    b3 = ~(b0 | b1 | b2)
+    if b0.any():
+        s = 2.0 * np.sqrt(tr[b0] + 1.0)
+        q[b0] = np.stack([0.25 * s, (r21[b0] - r12[b0]) / s, (r02[b0] - r20[b0]) / s,
+                          (r10[b0] - r01[b0]) / s], axis=1)
+    if b1.any():
+        s = 2.0 * np.sqrt(1.0 + r00[b1] - r11[b1] - r22[b1])
+        q[b1] = np.stack([(r21[b1] - r12[b1]) / s, 0.25 * s, (r01[b1] + r10[b1]) / s,
+                          (r02[b1] + r20[b1]) / s], axis=1)
+    if b2.any():
+        s = 2.0 * np.sqrt(1.0 + r11[b2] - r00[b2] - r22[b2])
+        q[b2] = np.stack([(r02[b2] - r20[b2]) / s, (r01[b2] + r10[b2]) / s, 0.25 * s,
+                          (r12[b2] + r21[b2]) / s], axis=1)
+    if b3.any():
+        s = 2.0 * np.sqrt(1.0 + r22[b3] - r00[b3] - r11[b3])
+        q[b3] = np.stack([(r10[b3] - r01[b3]) / s, (r02[b3] + r20[b3]) / s,
+                          (r12[b3] + r21[b3]) / s, 0.25 * s], axis=1)
+    return unit_quats(q)
 
 
 def quat_from_xyzw(q_xyzw) -> np.ndarray:
@@ -137,6 +243,19 @@ def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
             aw * bz + ax * by - ay * bx + az * bw,
         ]
     )
+
+
+def quat_multiply_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``quat_multiply(a, b[i])`` for every row of ``b`` (N, 4): the same products and sums, in
+    the same order, element by element (so the same bits), without a Python loop."""
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b[:, 0], b[:, 1], b[:, 2], b[:, 3]
+    out = np.empty((b.shape[0], 4))
+    out[:, 0] = aw * bw - ax * bx - ay * by - az * bz
+    out[:, 1] = aw * bx + ax * bw + ay * bz - az * by
+    out[:, 2] = aw * by - ax * bz + ay * bw + az * bx
+    out[:, 3] = aw * bz + ax * by - ay * bx + az * bw
+    return out
 
 
 def quat_conjugate(q: np.ndarray) -> np.ndarray:

@@ -314,10 +314,12 @@ class Backend(ABC):
         sf, sm = self.config.ft_noise
         if sf == 0.0 and sm == 0.0:
             return wrench
-        n = self._rng.standard_normal(6)
-        n[:3] *= sf
-        n[3:] *= sm
-        return wrench + n
+        # wrench + n * [sf x3, sm x3] in Python floats: the same products and sums (1 kHz path)
+        sf, sm = float(sf), float(sm)
+        n0, n1, n2, n3, n4, n5 = self._rng.standard_normal(6).tolist()
+        w0, w1, w2, w3, w4, w5 = np.asarray(wrench, dtype=float).tolist()
+        return np.array((w0 + n0 * sf, w1 + n1 * sf, w2 + n2 * sf,
+                         w3 + n3 * sm, w4 + n4 * sm, w5 + n5 * sm))
 
     def __enter__(self) -> Backend:
         return self
