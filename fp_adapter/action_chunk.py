@@ -21,7 +21,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fp_adapter.spatial import continuous_signs, matrix_to_quat_rows, matrix_to_rotvec
+from fp_adapter.spatial import (
+    continuous_signs,
+    matrix_to_quat_rows,
+    matrix_to_rotvec,
+    unit_quats_to_matrices,
+)
 
 __all__ = [
     "ActionChunk",
@@ -161,18 +166,7 @@ def grid_index(t: float, dt: float) -> int:
 
 def quats_to_matrices(q: np.ndarray) -> np.ndarray:
     """(N, 4) unit quaternions ``[w, x, y, z]`` -> (N, 3, 3) rotation matrices."""
-    w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
-    R = np.empty((q.shape[0], 3, 3))
-    R[:, 0, 0] = 1 - 2 * (y * y + z * z)
-    R[:, 0, 1] = 2 * (x * y - w * z)
-    R[:, 0, 2] = 2 * (x * z + w * y)
-    R[:, 1, 0] = 2 * (x * y + w * z)
-    R[:, 1, 1] = 1 - 2 * (x * x + z * z)
-    R[:, 1, 2] = 2 * (y * z - w * x)
-    R[:, 2, 0] = 2 * (x * z - w * y)
-    R[:, 2, 1] = 2 * (y * z + w * x)
-    R[:, 2, 2] = 1 - 2 * (x * x + y * y)
-    return R
+    return unit_quats_to_matrices(q)
 
 
 def matrices_to_quats(R: np.ndarray) -> np.ndarray:

@@ -27,6 +27,7 @@ __all__ = [
     "continuous_signs",
     "unit_quats",
     "quat_to_matrix_rows",
+    "unit_quats_to_matrices",
     "matrix_to_quat_rows",
     "quat_from_xyzw",
     "quat_to_xyzw",
@@ -171,9 +172,14 @@ def unit_quats(q: np.ndarray) -> np.ndarray:
 def quat_to_matrix_rows(q: np.ndarray) -> np.ndarray:
     """``np.array([quat_to_matrix(r) for r in q])`` of (N, 4) quaternions: (N, 3, 3), the same
     arithmetic element by element."""
-    u = unit_quats(q)
-    w, x, y, z = u[:, 0], u[:, 1], u[:, 2], u[:, 3]
-    R = np.empty((u.shape[0], 3, 3))
+    return unit_quats_to_matrices(unit_quats(q))
+
+
+def unit_quats_to_matrices(q: np.ndarray) -> np.ndarray:
+    """(N, 4) unit quaternions ``[w, x, y, z]`` -> (N, 3, 3) rotation matrices (no
+    normalisation)."""
+    w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    R = np.empty((q.shape[0], 3, 3))
     R[:, 0, 0] = 1 - 2 * (y * y + z * z)
     R[:, 0, 1] = 2 * (x * y - w * z)
     R[:, 0, 2] = 2 * (x * z + w * y)
