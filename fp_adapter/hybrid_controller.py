@@ -219,7 +219,9 @@ class MotionForceCommand:
         other field as this command was built with, without validating those again: they are
         this command's own read-only arrays, shared (a streaming scheduler changes the pose
         target and its feed-forward at every tick, the force settings far less often).
-        ``pose``, ``twist`` and ``accel`` are checked as the constructor checks them."""
+        ``pose`` (TCP target ``[x, y, z, qw, qx, qy, qz]`` in the world, m), ``twist`` and
+        ``accel`` (its feed-forward, world axes, ``[v; w]`` in m/s, rad/s and m/s^2, rad/s^2)
+        are checked as the constructor checks them."""
         cmd = object.__new__(type(self))
         cmd.__dict__.update(self.__dict__)
         set_ = object.__setattr__
