@@ -582,6 +582,18 @@ def _selection_line(sel: dict) -> str:
               help="Fraction of episodes held out for the validation loss.")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--targets", type=TARGETS, default="commanded", show_default=True, help=TARGETS_HELP)
+@click.option("--model", "model_kind", type=click.Choice(["vision", "vision-force", "foar"]),
+              default="vision", show_default=True,
+              help="vision: vision-global; vision-force: vision-force-global (+ wrench history); "
+                   "foar: foar-global (wrench history gated by a contact predictor); "
+                   "fp_adapter/force_global_policy.py.")
+@click.option("--wrench-window", type=click.IntRange(1, 1000), default=10, show_default=True,
+              help="vision-force / foar: wrench-history bins, each ACTION_DT s (10 x 0.1 s: "
+                   "the last 1 s at 10 Hz).")
+@click.option("--contact-threshold", type=click.FloatRange(0.0, 1000.0, min_open=True),
+              default=1.0, show_default=True,
+              help="foar: contact label where the force norm exceeds this (N) between one bin "
+                   "before the image and the chunk's end.")
 @_selection_options
 @click.option("--select-method", type=click.Choice(["global", "global+scheduler"]),
               default="global", show_default=True,
@@ -591,7 +603,8 @@ def _selection_line(sel: dict) -> str:
 @click.pass_context
 def train_global_cmd(ctx: click.Context, demos: str, out: str, epochs: int, batch_size: int,
                      lr: float, horizon: int, action_dt: float, image_size: int, threads: int,
-                     val_fraction: float, seed: int, targets: str, select_method: str,
+                     val_fraction: float, seed: int, targets: str, model_kind: str,
+                     wrench_window: int, contact_threshold: float, select_method: str,
                      as_json: bool, **select: object) -> None:
     """Train the reference vision-only global policy on the demonstrations in DEMOS.
 
@@ -603,11 +616,34 @@ def train_global_cmd(ctx: click.Context, demos: str, out: str, epochs: int, batc
     OUT/config.json's `selection` and OUT/selection.json). JSON keys: out, episodes, samples,
     epochs, train_loss, val_loss, wall_s, loss_png, params, targets, selection (with
     --select-every: chosen_epoch, seeds, method, policy, file, candidates [{epoch, final,
-    mean_stages}]).
+    mean_stages}]). --model vision-force / foar train the force-aware baselines (plug-ins
+    vision-force-global / foar-global; extra JSON keys model, wrench_window_s, contact_fraction,
+    val_contact_accuracy); they have no --select-every yet.
     """
+    from click.core import ParameterSource
+
     from fp_adapter.vision_policy import TrainSettings, train_vision_policy
 
     _check_output_dir(out)
+    if model_kind == "vision":
+        given = [n for n in ("wrench_window", "contact_threshold")
+                 if ctx.get_parameter_source(n) not in (ParameterSource.DEFAULT, None)]
+        if given:
+            raise click.UsageError(f"--{given[0].replace('_', '-')} needs --model vision-force "
+                                   f"or foar")
+    elif select["select_every"]:
+        raise click.UsageError(f"--select-every is not supported with --model {model_kind} "
+                               f"(closed-loop selection runs vision-global only)")
+    else:
+        from fp_adapter.force_global_policy import ForceSettings, train_force_policy
+
+        _emit(train_force_policy(demos, out, TrainSettings(
+            epochs=epochs, batch_size=batch_size, lr=lr, horizon=horizon, action_dt=action_dt,
+            image_size=image_size, threads=threads, val_fraction=val_fraction, seed=seed,
+            targets=targets), ForceSettings(kind=model_kind, window=wrench_window,
+                                            contact_n=contact_threshold),
+            progress=not as_json), as_json)
+        return
     sel = _selection_spec(ctx, "global", select, ("select_method",), method=select_method)
     if sel is not None:
         from fp_adapter.demonstrations import list_episodes
@@ -860,7 +896,8 @@ def bench_local_policy_cmd(ckpt: str | None, steps: int, threads: int, loaded: b
               help="Simulation backend (pybullet, sapien, or a plug-in's).")
 @click.option("--policy", required=True,
               help="Global policy: a plug-in FILE.py, an installed policy's name, or a reference "
-                   "plug-in: scripted-privileged, vision-global.")
+                   "plug-in: scripted-privileged, vision-global, vision-force-global, "
+                   "foar-global.")
 @click.option("--policy-name", default=None, help="Which policy of the file, when it has several.")
 @click.option("--option", "options", multiple=True, metavar="KEY=VALUE",
               help="Passed to the policy's factory; repeatable.")

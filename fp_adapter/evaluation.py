@@ -68,7 +68,9 @@ __all__ = [
 REPO = Path(__file__).resolve().parents[1]
 #: Names of the reference global-policy plug-ins shipped in ``plugins/``.
 REFERENCE_POLICIES = {"scripted-privileged": REPO / "plugins" / "scripted_global.py",
-                      "vision-global": REPO / "plugins" / "vision_global.py"}
+                      "vision-global": REPO / "plugins" / "vision_global.py",
+                      "vision-force-global": REPO / "plugins" / "vision_force_global.py",
+                      "foar-global": REPO / "plugins" / "foar_global.py"}
 EXECUTORS = ("local", "ray")
 VIDEO_CAMERA = "video"
 VIDEO_SIZE = (320, 240)  # px
@@ -167,8 +169,9 @@ def policy_label(policy: str, policy_name: str | None = None) -> str:
 def result_name(spec: EvalSpec, policy: str, labels: str | None, local_phi: str | None = None,
                 train_backend: str | None = None) -> str:
     """The file stem of a result: ``task__backend__method__policy[__labels][__phi][__trained-on]
-    [__variant][__push]``; ``policy`` is :func:`policy_label`, ``local_phi`` the phi the local
-    policy was really fed (``derived`` or the global policy's own; see
+    [__variant][__push][__zero-force]`` (``zero-force``: ``--option zero_force=true``, the
+    ablation of the force-aware baselines); ``policy`` is :func:`policy_label`, ``local_phi`` the
+    phi the local policy was really fed (``derived`` or the global policy's own; see
     :func:`fp_adapter.wrap.phi_source`)."""
     parts = [resolve_task(spec.task), spec.backend, spec.method, policy]
     if spec.method == "force-policy" and labels and labels != "adaptive":
@@ -190,6 +193,9 @@ def result_name(spec: EvalSpec, policy: str, labels: str | None, local_phi: str 
             parts.append(f"gate{gate:g}N")
     if getattr(spec, "controller_limits", None):
         parts.append("limits-override")
+    options = getattr(spec, "options", None) or {}
+    if str(options.get("zero_force", "")).strip().lower() in ("true", "1", "yes"):
+        parts.append("zero-force")  # the ablation of the force-aware baselines (issue 16)
     return "__".join(_slug(p) for p in parts)
 
 

@@ -68,7 +68,10 @@ __all__ = [
     "train_vision_policy",
     "save_checkpoint",
     "load_checkpoint",
+    "load_weights",
     "pose_features",
+    "conv_stack",
+    "image_features",
 ]
 
 CHECKPOINT_FORMAT = "fp_adapter.vision_global"
@@ -156,6 +159,34 @@ def _torch():
     return torch
 
 
+def conv_stack(channels: tuple[int, ...]):
+    """The image encoder's convolutions (GroupNorm, ReLU) on a (B, 3, H, W) image; its output
+    has ``channels[-1]`` maps (:func:`image_features` turns them into ``3 * channels[-1]``
+    values)."""
+    nn = _torch().nn
+    layers: list = []
+    c_in = 3
+    for i, c in enumerate(channels):
+        k, s = (5, 2) if i == 0 else (3, 2 if i == 2 else 1)
+        layers += [nn.Conv2d(c_in, c, k, stride=s, padding=k // 2),
+                   nn.GroupNorm(4 if c % 4 == 0 else 1, c), nn.ReLU()]
+        c_in = c
+    return nn.Sequential(*layers)
+
+
+def image_features(f):
+    """(B, 3C) features of (B, C, h, w) feature maps: the spatial soft-argmax (expected x, then
+    y, in [-1, 1] image coordinates) and the global average of each map."""
+    torch = _torch()
+    b, c, h, w = f.shape
+    attn = torch.softmax(f.reshape(b, c, h * w), dim=-1).reshape(b, c, h, w)
+    ys = torch.linspace(-1.0, 1.0, h, device=f.device)
+    xs = torch.linspace(-1.0, 1.0, w, device=f.device)
+    kx = (attn.sum(dim=2) * xs).sum(dim=-1)
+    ky = (attn.sum(dim=3) * ys).sum(dim=-1)
+    return torch.cat([kx, ky, f.mean(dim=(2, 3))], dim=1)
+
+
 def VisionMotorNet(cfg: VisionPolicyConfig):  # noqa: N802 - a module factory named as the class
     """The network of the module docstring, as a ``torch.nn.Module`` (``forward(img, pose) ->
     (deltas (B, H, 6) normalised, phi (B, feature_dim))``)."""
@@ -165,31 +196,16 @@ def VisionMotorNet(cfg: VisionPolicyConfig):  # noqa: N802 - a module factory na
     class _Net(nn.Module):
         def __init__(self) -> None:
             super().__init__()
-            ch = list(cfg.channels)
-            layers: list[nn.Module] = []
-            c_in = 3
-            for i, c in enumerate(ch):
-                k, s = (5, 2) if i == 0 else (3, 2 if i == 2 else 1)
-                layers += [nn.Conv2d(c_in, c, k, stride=s, padding=k // 2),
-                           nn.GroupNorm(4 if c % 4 == 0 else 1, c), nn.ReLU()]
-                c_in = c
-            self.conv = nn.Sequential(*layers)
+            self.conv = conv_stack(tuple(cfg.channels))
             self.pose = nn.Sequential(nn.Linear(9, 64), nn.ReLU())
-            self.trunk = nn.Sequential(nn.Linear(3 * c_in + 64, 256), nn.ReLU(),
+            self.trunk = nn.Sequential(nn.Linear(3 * cfg.channels[-1] + 64, 256), nn.ReLU(),
                                        nn.Linear(256, cfg.feature_dim), nn.ReLU())
             self.head = nn.Linear(cfg.feature_dim, cfg.horizon * 6)
 
         def forward(self, img, pose):
-            f = self.conv(img)
-            b, c, h, w = f.shape
-            attn = torch.softmax(f.reshape(b, c, h * w), dim=-1).reshape(b, c, h, w)
-            ys = torch.linspace(-1.0, 1.0, h, device=f.device)
-            xs = torch.linspace(-1.0, 1.0, w, device=f.device)
-            kx = (attn.sum(dim=2) * xs).sum(dim=-1)
-            ky = (attn.sum(dim=3) * ys).sum(dim=-1)
-            feat = torch.cat([kx, ky, f.mean(dim=(2, 3)), self.pose(pose)], dim=1)
+            feat = torch.cat([image_features(self.conv(img)), self.pose(pose)], dim=1)
             phi = self.trunk(feat)
-            return self.head(phi).reshape(b, cfg.horizon, 6), phi
+            return self.head(phi).reshape(img.shape[0], cfg.horizon, 6), phi
 
     return _Net()
 
@@ -205,7 +221,7 @@ def _episode_samples(ep, horizon: int, dt: float, size: int, camera: str,
     R_all = _quat_to_R(pose[:, 3:])
     goal = target_stream(ep, targets)  # poses at the state times t
     seq = ep.images(camera)
-    imgs, poses, deltas = [], [], []
+    imgs, poses, deltas, times = [], [], [], []
     for frame in seq:
         i0 = int(np.clip(np.searchsorted(t, frame.t), 0, t.shape[0] - 1))
         p0, R0 = pose[i0, :3], R_all[i0]
@@ -217,35 +233,39 @@ def _episode_samples(ep, horizon: int, dt: float, size: int, camera: str,
         imgs.append(_resize(frame.rgb, size))
         poses.append(pose[i0])
         deltas.append(d)
-    return imgs, poses, deltas
+        times.append(float(frame.t))
+    return imgs, poses, deltas, times
 
 
 def build_dataset(paths: list[Path], horizon: int, dt: float, size: int,
                   camera: str = "global", targets: str = "commanded") -> dict[str, np.ndarray]:
     """Samples of the episode files ``paths``: ``images`` (S, size, size, 3) uint8, ``poses``
     (S, 7) measured, ``deltas`` (S, H, 6) of the ``targets`` poses (``"commanded"`` or
-    ``"measured"``) relative to them, and ``episode`` (S,) indices into ``paths``."""
+    ``"measured"``) relative to them, ``episode`` (S,) indices into ``paths`` and ``t`` (S,) the
+    image times (s from the episode's start)."""
     from fp_adapter.demonstrations import load_episode
 
-    imgs, poses, deltas, epi = [], [], [], []
+    imgs, poses, deltas, epi, times = [], [], [], [], []
     for k, p in enumerate(paths):
         ep = load_episode(p)
-        a, b, c = _episode_samples(ep, horizon, dt, size, camera, targets)
+        a, b, c, d = _episode_samples(ep, horizon, dt, size, camera, targets)
         imgs += a
         poses += b
         deltas += c
+        times += d
         epi += [k] * len(a)
     if not imgs:
         raise ValueError(f"no {camera!r} images in {len(paths)} episode(s)")
     return {"images": np.stack(imgs), "poses": np.stack(poses), "deltas": np.stack(deltas),
-            "episode": np.array(epi)}
+            "episode": np.array(epi), "t": np.array(times)}
 
 
 # -- checkpoint -----------------------------------------------------------------------------------
 def save_checkpoint(out_dir: str | os.PathLike, model, cfg: VisionPolicyConfig,
-                    extra: dict | None = None) -> Path:
+                    extra: dict | None = None, fmt: str = CHECKPOINT_FORMAT) -> Path:
     """Write ``model.pt`` then ``config.json`` (with the weights' SHA-256) atomically into
-    ``out_dir`` (created); returns the directory."""
+    ``out_dir`` (created); returns the directory. ``fmt``: the ``format`` field (the force-aware
+    baselines of :mod:`fp_adapter.force_global_policy` write their own)."""
     torch = _torch()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -253,7 +273,7 @@ def save_checkpoint(out_dir: str | os.PathLike, model, cfg: VisionPolicyConfig,
     torch.save({k: v.detach().cpu() for k, v in model.state_dict().items()}, buf)
     data = buf.getvalue()
     atomic_write(out / WEIGHTS_FILE, data)
-    conf = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "weights": WEIGHTS_FILE,
+    conf = {"format": fmt, "version": CHECKPOINT_VERSION, "weights": WEIGHTS_FILE,
             "weights_sha256": hashlib.sha256(data).hexdigest(), "config": asdict(cfg),
             **(extra or {})}
     conf = json.loads(json.dumps(conf))  # exactly what a reader will see (tuples become lists)
@@ -262,29 +282,32 @@ def save_checkpoint(out_dir: str | os.PathLike, model, cfg: VisionPolicyConfig,
     return out
 
 
-def _field(conf: dict, key: str, kind, path: Path, n: int | None = None, positive=False):
+def _field(conf: dict, key: str, kind, path: Path, n: int | None = None, positive=False,
+           section: str = "config"):
+    """``conf[key]`` checked to be of ``kind`` (``n`` finite numbers for ``list``; ``positive``:
+    > 0); errors name ``<section>.<key>``."""
     if key not in conf:
-        raise CheckpointError(path, f"config.{key}", "missing")
+        raise CheckpointError(path, f"{section}.{key}", "missing")
     v = conf[key]
     if kind is float and isinstance(v, int) and not isinstance(v, bool):
         v = float(v)
     if kind in (int, float, str) and (not isinstance(v, kind) or isinstance(v, bool)):
-        raise CheckpointError(path, f"config.{key}", f"expected {kind.__name__}, got {v!r}")
+        raise CheckpointError(path, f"{section}.{key}", f"expected {kind.__name__}, got {v!r}")
     if kind is list:
         if not isinstance(v, list) or (n is not None and len(v) != n) or not all(
                 isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
                 for x in v):
             want = f"{n} numbers" if n else "a list of numbers"
-            raise CheckpointError(path, f"config.{key}", f"expected {want}, got {v!r}")
+            raise CheckpointError(path, f"{section}.{key}", f"expected {want}, got {v!r}")
         if positive and not all(x > 0 for x in v):
-            raise CheckpointError(path, f"config.{key}", f"values must be > 0, got {v!r}")
+            raise CheckpointError(path, f"{section}.{key}", f"values must be > 0, got {v!r}")
         return tuple(v)
     if positive and not v > 0:
-        raise CheckpointError(path, f"config.{key}", f"must be > 0, got {v!r}")
+        raise CheckpointError(path, f"{section}.{key}", f"must be > 0, got {v!r}")
     return v
 
 
-def _read_config(cfg_path: Path) -> tuple[dict, VisionPolicyConfig]:
+def _read_config(cfg_path: Path, fmt: str = CHECKPOINT_FORMAT) -> tuple[dict, VisionPolicyConfig]:
     try:
         conf = json.loads(cfg_path.read_text())
     except FileNotFoundError:
@@ -294,8 +317,8 @@ def _read_config(cfg_path: Path) -> tuple[dict, VisionPolicyConfig]:
         raise CheckpointError(cfg_path, "file", f"not valid JSON ({exc})") from None
     if not isinstance(conf, dict):
         raise CheckpointError(cfg_path, "file", "not a JSON object")
-    if conf.get("format") != CHECKPOINT_FORMAT:
-        raise CheckpointError(cfg_path, "format", f"expected {CHECKPOINT_FORMAT!r}, got "
+    if conf.get("format") != fmt:
+        raise CheckpointError(cfg_path, "format", f"expected {fmt!r}, got "
                                                   f"{conf.get('format')!r}")
     if conf.get("version") != CHECKPOINT_VERSION:
         raise CheckpointError(cfg_path, "version", f"expected {CHECKPOINT_VERSION}, got "
@@ -335,13 +358,20 @@ def _read_config(cfg_path: Path) -> tuple[dict, VisionPolicyConfig]:
 def load_checkpoint(path: str | os.PathLike):
     """``(config, model in eval mode, the config.json dict)`` of the checkpoint directory (or its
     ``config.json``) ``path``; every problem is a :class:`CheckpointError` naming file and field."""
-    torch = _torch()
     p = Path(path)
     cfg_path = p if p.name == CONFIG_FILE else p / CONFIG_FILE
     conf, cfg = _read_config(cfg_path)
+    return cfg, load_weights(cfg_path, conf, lambda: VisionMotorNet(cfg)), conf
+
+
+def load_weights(cfg_path: Path, conf: dict, build):
+    """The network ``build()`` (in eval mode) with the weights that the checked config ``conf``
+    (read from ``cfg_path``) names: hashes, weights-only unpickling, every tensor's name, shape,
+    dtype and finiteness checked against ``build()`` on torch's ``meta`` device first."""
+    torch = _torch()
     w_path = cfg_path.parent / conf["weights"]
     with torch.device("meta"):  # the shapes the config implies, without allocating
-        want = VisionMotorNet(cfg).state_dict()
+        want = build().state_dict()
     check_parameter_count(cfg_path, "config", sum(v.numel() for v in want.values()))
     try:
         data = read_weights(w_path)
@@ -371,10 +401,10 @@ def load_checkpoint(path: str | os.PathLike):
                                                              f"{v.dtype}")
         if not bool(torch.isfinite(state[k]).all()):
             raise CheckpointError(w_path, f"state_dict.{k}", "contains NaN or inf")
-    model = VisionMotorNet(cfg)
+    model = build()
     model.load_state_dict(state)
     model.eval()
-    return cfg, model, conf
+    return model
 
 
 # -- runtime policy -------------------------------------------------------------------------------
@@ -419,8 +449,14 @@ class VisionGlobalPolicy:
 
     def _infer(self, obs: dict) -> dict:
         torch = _torch()
-        from fp_adapter.action_chunk import matrices_to_quats, rotvecs_to_matrices
+        img, pose = self._image_pose(obs)
+        with torch.no_grad():
+            out, phi = self.model(img, pose)
+        return self._chunk(obs, out, phi)
 
+    def _image_pose(self, obs: dict):
+        """The network's image (1, 3, S, S) and pose (1, 9) inputs of ``obs``."""
+        torch = _torch()
         cfg = self.cfg
         images = obs.get("images") or {}
         if cfg.camera not in images:
@@ -429,9 +465,15 @@ class VisionGlobalPolicy:
         rgb = _resize(np.asarray(images[cfg.camera]["rgb"]), cfg.image_size)
         img = torch.from_numpy(rgb.astype(np.float32) / 255.0 - 0.5).permute(2, 0, 1)[None]
         tcp = np.asarray(obs["tcp_pose"], float)
-        pose = torch.from_numpy(pose_features(tcp, cfg))
-        with torch.no_grad():
-            out, phi = self.model(img, pose)
+        return img, torch.from_numpy(pose_features(tcp, cfg))
+
+    def _chunk(self, obs: dict, out, phi) -> dict:
+        """The policy's output dict from the network's normalised offsets ``out`` (1, H, 6) and
+        feature ``phi`` (1, feature_dim), relative to ``obs``'s TCP pose."""
+        from fp_adapter.action_chunk import matrices_to_quats, rotvecs_to_matrices
+
+        cfg = self.cfg
+        tcp = np.asarray(obs["tcp_pose"], float)
         d = out[0].numpy().astype(float) * np.asarray(cfg.delta_std) + np.asarray(cfg.delta_mean)
         R0 = _quat_to_R(tcp[3:])[0]
         R = rotvecs_to_matrices(d[:, 3:]) @ R0

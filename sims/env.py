@@ -12,7 +12,10 @@ Observation (all times are seconds from reset, every stream with its own timesta
 as a robot reports it); ``tcp_twist`` ``[v, w]`` (world axes, TCP point); ``wrench`` (robot on
 environment, about the TCP, world axes, gravity-compensated F/T); ``q``; ``gripper`` (0: a rigid
 tool); ``images``: camera name -> ``{"rgb", "depth", "t", "K", "pose"}`` of the latest frame (15 Hz);
-``meta``: frames and conventions, the renderer that produced the images.
+``meta``: frames and conventions, the renderer that produced the images; ``wrench_history``:
+the last :data:`WRENCH_HISTORY_S` s of the 1 kHz F/T stream, ``{"t": (N,) s, "wrench": (N, 6)}``
+(same convention as ``wrench``, oldest first, the latest sample last), for policies that take a
+window of the wrench (the force-aware baselines, ``fp_adapter.force_global_policy``).
 ``info``: ``stages`` (accumulated stage-wise scores), ``success``, ``phase``, ``fault``,
 ``privileged`` (object poses; for experts and metrics only), ``gt_frame``.
 
@@ -59,10 +62,12 @@ from sims.robot import HOME_Q
 from sims.scenes import make_backend
 from sims.tasks.base import GTFrame, Task
 
-__all__ = ["TaskEnv", "Recorder", "Disturbance", "default_cameras", "CONTACT_TRIGGER_N"]
+__all__ = ["TaskEnv", "Recorder", "Disturbance", "default_cameras", "CONTACT_TRIGGER_N",
+           "WRENCH_HISTORY_S"]
 
 WRENCH_CONVENTION = "robot_on_environment; moment about tcp; world axes; gravity-compensated"
 CONTACT_TRIGGER_N = 2.0  # N: a "contact" trigger fires when the F/T force norm first exceeds it
+WRENCH_HISTORY_S = 2.0  # s of the 1 kHz wrench stream kept for the observation's wrench_history
 
 
 class Recorder(Protocol):
@@ -201,6 +206,10 @@ class TaskEnv:
         self.q0 = self.model.ik(p0, R0, HOME_Q)
         self.state = be.reset(self.q0)
         self.model.update(self.state.q, self.state.dq)
+        # ring buffer of (t, wrench) rows, one per tick; _n_hist rows written so far
+        self._hist = np.zeros((int(round(WRENCH_HISTORY_S / be.dt)) + 1, 7))
+        self._n_hist = 0
+        self._push_history(self.state.t, self.state.wrench)
         self.recorder = recorder
         self.faults: list[str] = []
         self._next_image_t = 0.0
@@ -263,6 +272,7 @@ class TaskEnv:
             self._disturb(st.t, st.wrench)
         self._ticks += 1
         self.state = st
+        self._push_history(st.t, st.wrench)
         np.maximum(self.max_wrench, np.abs(st.wrench), out=self.max_wrench)
         if self.recorder is not None:
             pose = np.concatenate([model.p, matrix_to_quat(model.R)])
@@ -343,6 +353,21 @@ class TaskEnv:
         render or for a camera this env does not render."""
         return self._images.get(camera)
 
+    def _push_history(self, t: float, wrench: np.ndarray) -> None:
+        cap = self._hist.shape[0]
+        if self._n_hist and self._hist[(self._n_hist - 1) % cap, 0] == t:
+            self._n_hist -= 1  # the reset's reading and the first tick's are one sample
+        row = self._hist[self._n_hist % cap]
+        row[0] = t
+        row[1:] = wrench
+        self._n_hist += 1
+
+    def wrench_history(self) -> dict:
+        """The kept 1 kHz F/T samples, oldest first: ``{"t": (N,) s, "wrench": (N, 6)}``."""
+        n, cap = self._n_hist, self._hist.shape[0]
+        rows = self._hist[:n] if n <= cap else np.roll(self._hist, -(n % cap), axis=0)
+        return {"t": rows[:, 0].copy(), "wrench": rows[:, 1:].copy()}
+
     def _obs(self) -> dict:
         st, m = self.state, self.model
         m_p, m_R = m.p.copy(), m.R.copy()
@@ -354,6 +379,7 @@ class TaskEnv:
             "tcp_pose": np.concatenate([m_p, matrix_to_quat(m_R)]),
             "tcp_twist": m.J @ st.dq,
             "wrench": st.wrench.copy(),
+            "wrench_history": self.wrench_history(),
             "q": st.q.copy(),
             "gripper": 0.0,
             "images": images,
