@@ -576,6 +576,9 @@ def _selection_line(sel: dict) -> str:
               help="Seconds between waypoints (horizon x action-dt = the chunk's span).")
 @click.option("--image-size", type=click.IntRange(16, 256), default=64, show_default=True,
               help="Square input resolution (images are resized to it).")
+@click.option("--camera", default="global", show_default=True,
+              help="Input camera(s) of the demos, several joined by '+' (e.g. global+wrist: "
+                   "one convolution tower each).")
 @click.option("--threads", type=click.IntRange(1, 64), default=2, show_default=True,
               help="Torch CPU threads.")
 @click.option("--val-fraction", type=click.FloatRange(0.0, 0.5), default=0.1, show_default=True,
@@ -602,8 +605,8 @@ def _selection_line(sel: dict) -> str:
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON summary object.")
 @click.pass_context
 def train_global_cmd(ctx: click.Context, demos: str, out: str, epochs: int, batch_size: int,
-                     lr: float, horizon: int, action_dt: float, image_size: int, threads: int,
-                     val_fraction: float, seed: int, targets: str, model_kind: str,
+                     lr: float, horizon: int, action_dt: float, image_size: int, camera: str,
+                     threads: int, val_fraction: float, seed: int, targets: str, model_kind: str,
                      wrench_window: int, contact_threshold: float, select_method: str,
                      as_json: bool, **select: object) -> None:
     """Train the reference vision-only global policy on the demonstrations in DEMOS.
@@ -639,8 +642,8 @@ def train_global_cmd(ctx: click.Context, demos: str, out: str, epochs: int, batc
 
         _emit(train_force_policy(demos, out, TrainSettings(
             epochs=epochs, batch_size=batch_size, lr=lr, horizon=horizon, action_dt=action_dt,
-            image_size=image_size, threads=threads, val_fraction=val_fraction, seed=seed,
-            targets=targets), ForceSettings(kind=model_kind, window=wrench_window,
+            image_size=image_size, camera=camera, threads=threads, val_fraction=val_fraction,
+            seed=seed, targets=targets), ForceSettings(kind=model_kind, window=wrench_window,
                                             contact_n=contact_threshold),
             progress=not as_json), as_json)
         return
@@ -656,8 +659,8 @@ def train_global_cmd(ctx: click.Context, demos: str, out: str, epochs: int, batc
         sel_task = prepare(sel, paths)
     rep = train_vision_policy(demos, out, TrainSettings(
         epochs=epochs, batch_size=batch_size, lr=lr, horizon=horizon, action_dt=action_dt,
-        image_size=image_size, threads=threads, val_fraction=val_fraction, seed=seed,
-        targets=targets),
+        image_size=image_size, camera=camera, threads=threads, val_fraction=val_fraction,
+        seed=seed, targets=targets),
         progress=not as_json, candidate_every=0 if sel is None else sel.every)
     if sel is not None:
         rep["selection"] = _run_selection(sel, out, epochs, sel_task, as_json)

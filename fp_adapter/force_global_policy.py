@@ -64,8 +64,8 @@ from fp_adapter.vision_policy import (
     _read_config,
     _shift,
     build_dataset,
-    conv_stack,
-    image_features,
+    camera_towers,
+    encode_cameras,
     load_weights,
     pose_features,
     save_checkpoint,
@@ -206,22 +206,22 @@ def ForceMotorNet(cfg: VisionPolicyConfig, fcfg: ForceInputConfig):  # noqa: N80
     class _Net(nn.Module):
         def __init__(self) -> None:
             super().__init__()
-            c = cfg.channels[-1]
-            self.conv = conv_stack(tuple(cfg.channels))
+            self.conv, self.extra_convs, n_img = camera_towers(cfg)
             self.pose = nn.Sequential(nn.Linear(9, 64), nn.ReLU())
             self.force = nn.Sequential(nn.Flatten(), nn.Linear(6 * fcfg.window, fcfg.force_dim),
                                        nn.ReLU(), nn.Linear(fcfg.force_dim, fcfg.force_dim),
                                        nn.ReLU())
             if fcfg.kind == "foar":
-                self.contact = nn.Sequential(nn.Linear(3 * c + 64, 64), nn.ReLU(),
+                self.contact = nn.Sequential(nn.Linear(n_img + 64, 64), nn.ReLU(),
                                              nn.Linear(64, 1))
-            self.trunk = nn.Sequential(nn.Linear(3 * c + 64 + fcfg.force_dim, 256), nn.ReLU(),
+            self.trunk = nn.Sequential(nn.Linear(n_img + 64 + fcfg.force_dim, 256), nn.ReLU(),
                                        nn.Linear(256, cfg.feature_dim), nn.ReLU())
             self.head = nn.Linear(cfg.feature_dim, cfg.horizon * 6)
             self.gate_override: float | None = None
 
         def forward(self, img, pose, wrench):
-            vis = torch.cat([image_features(self.conv(img)), self.pose(pose)], dim=1)
+            vis = torch.cat([encode_cameras(self.conv, self.extra_convs, img, cfg.camera),
+                             self.pose(pose)], dim=1)
             z = self.force(wrench)
             logit = None
             if fcfg.kind == "foar":

@@ -2,8 +2,10 @@
 camera image and the TCP pose to a ~1 s chunk of absolute TCP poses, position control only.
 
 **Model** (:class:`VisionMotorNet`, plain torch): four 3x3/5x5 convolutions (GroupNorm, ReLU) on the
-``image_size`` RGB image, a spatial soft-argmax (one expected image coordinate per feature map:
-where things are, what a reaching policy needs) and a global average pool; an MLP on the TCP pose
+``image_size`` RGB image of each camera (``camera`` names one, or several joined by ``+``, e.g.
+``"global+wrist"``: one convolution tower per camera, their features concatenated), a spatial
+soft-argmax (one expected image coordinate per feature map: where things are, what a reaching
+policy needs) and a global average pool; an MLP on the TCP pose
 (position normalised with the training set's statistics, orientation as the first two columns of
 its rotation matrix); a trunk MLP whose last hidden layer is the global feature **phi**
 (``feature_dim`` values, the penultimate layer); a linear head to ``horizon`` waypoints of
@@ -72,6 +74,9 @@ __all__ = [
     "pose_features",
     "conv_stack",
     "image_features",
+    "camera_names",
+    "camera_towers",
+    "encode_cameras",
 ]
 
 CHECKPOINT_FORMAT = "fp_adapter.vision_global"
@@ -87,7 +92,8 @@ CONFIG_LIMITS: dict[str, float] = {"image_size": 512, "horizon": 1000, "channels
 
 @dataclass(frozen=True)
 class VisionPolicyConfig:
-    """Architecture and normalisation. ``image_size`` px (square), ``camera`` name, ``horizon``
+    """Architecture and normalisation. ``image_size`` px (square), ``camera`` name (several joined
+    by ``+``: :func:`camera_names`), ``horizon``
     waypoints ``action_dt`` s apart, conv ``channels``, ``feature_dim`` (phi), ``pos_mean`` /
     ``pos_std`` (m) of the TCP position input, ``delta_mean`` / ``delta_std`` (m x3, rad x3) of the
     waypoint offsets, ``task`` the demos came from."""
@@ -125,6 +131,15 @@ class TrainSettings:
     channels: tuple[int, ...] = field(default=(16, 32, 32, 32))
     feature_dim: int = 128
     targets: str = "commanded"
+
+
+def camera_names(camera: str) -> tuple[str, ...]:
+    """The cameras of a ``camera`` field: ``"global"`` -> ``("global",)``, ``"global+wrist"`` ->
+    ``("global", "wrist")``; an empty or repeated name is a ``ValueError``."""
+    names = tuple(camera.split("+"))
+    if any(not n for n in names) or len(set(names)) != len(names):
+        raise ValueError(f"camera {camera!r}: expected names joined by '+', e.g. 'global+wrist'")
+    return names
 
 
 # -- geometry helpers -----------------------------------------------------------------------------
@@ -187,24 +202,50 @@ def image_features(f):
     return torch.cat([kx, ky, f.mean(dim=(2, 3))], dim=1)
 
 
+def camera_towers(cfg: VisionPolicyConfig):
+    """One :func:`conv_stack` per camera of ``cfg.camera``: ``(conv, extra_convs, n)`` with
+    ``conv`` the first camera's tower (so single-camera checkpoints keep their parameter names),
+    ``extra_convs`` a ``ModuleList`` of the others' and ``n`` the length of
+    :func:`encode_cameras`' output."""
+    nn = _torch().nn
+    n_cam = len(camera_names(cfg.camera))
+    extra = nn.ModuleList(conv_stack(tuple(cfg.channels)) for _ in range(n_cam - 1))
+    return conv_stack(tuple(cfg.channels)), extra, n_cam * 3 * cfg.channels[-1]
+
+
+def encode_cameras(conv, extra_convs, img, camera: str):
+    """(B, cameras x 3C) :func:`image_features` of ``img`` (B, 3 x cameras, S, S), the cameras'
+    RGB stacked along the channels in :func:`camera_names` order, each through its tower."""
+    torch = _torch()
+    towers = [conv, *extra_convs]
+    if img.shape[1] != 3 * len(towers):
+        raise ValueError(f"expected {3 * len(towers)} image channels ({camera!r}), got "
+                         f"{img.shape[1]}")
+    return torch.cat([image_features(t(img[:, 3 * k:3 * k + 3])) for k, t in enumerate(towers)],
+                     dim=1)
+
+
 def VisionMotorNet(cfg: VisionPolicyConfig):  # noqa: N802 - a module factory named as the class
     """The network of the module docstring, as a ``torch.nn.Module`` (``forward(img, pose) ->
-    (deltas (B, H, 6) normalised, phi (B, feature_dim))``)."""
+    (deltas (B, H, 6) normalised, phi (B, feature_dim))``; ``img`` (B, 3 x cameras, S, S): the
+    cameras' RGB stacked along the channels in :func:`camera_names` order). The first camera's
+    tower is ``conv`` (so single-camera checkpoints keep their parameter names), the others'
+    ``extra_convs``."""
     torch = _torch()
     nn = torch.nn
 
     class _Net(nn.Module):
         def __init__(self) -> None:
             super().__init__()
-            self.conv = conv_stack(tuple(cfg.channels))
+            self.conv, self.extra_convs, n_img = camera_towers(cfg)
             self.pose = nn.Sequential(nn.Linear(9, 64), nn.ReLU())
-            self.trunk = nn.Sequential(nn.Linear(3 * cfg.channels[-1] + 64, 256), nn.ReLU(),
+            self.trunk = nn.Sequential(nn.Linear(n_img + 64, 256), nn.ReLU(),
                                        nn.Linear(256, cfg.feature_dim), nn.ReLU())
             self.head = nn.Linear(cfg.feature_dim, cfg.horizon * 6)
 
         def forward(self, img, pose):
-            feat = torch.cat([image_features(self.conv(img)), self.pose(pose)], dim=1)
-            phi = self.trunk(feat)
+            feat = encode_cameras(self.conv, self.extra_convs, img, cfg.camera)
+            phi = self.trunk(torch.cat([feat, self.pose(pose)], dim=1))
             return self.head(phi).reshape(img.shape[0], cfg.horizon, 6), phi
 
     return _Net()
@@ -220,9 +261,14 @@ def _episode_samples(ep, horizon: int, dt: float, size: int, camera: str,
     t, pose = st.t, st.tcp_pose
     R_all = _quat_to_R(pose[:, 3:])
     goal = target_stream(ep, targets)  # poses at the state times t
-    seq = ep.images(camera)
+    seqs = [ep.images(c) for c in camera_names(camera)]
+    for c, other in zip(camera_names(camera)[1:], seqs[1:], strict=True):
+        if other.t.shape != seqs[0].t.shape or not np.allclose(other.t, seqs[0].t, atol=1e-6):
+            raise ValueError(f"{ep.path}: camera {c!r} frames are not at the times of "
+                             f"{camera_names(camera)[0]!r}: one policy input needs both")
     imgs, poses, deltas, times = [], [], [], []
-    for frame in seq:
+    for frames in zip(*seqs, strict=True):
+        frame = frames[0]
         i0 = int(np.clip(np.searchsorted(t, frame.t), 0, t.shape[0] - 1))
         p0, R0 = pose[i0, :3], R_all[i0]
         tk = frame.t + dt * np.arange(1, horizon + 1)
@@ -230,7 +276,7 @@ def _episode_samples(ep, horizon: int, dt: float, size: int, camera: str,
         d = np.empty((horizon, 6))
         d[:, :3] = np.stack([np.interp(tk, t, goal.p[:, j]) for j in range(3)], axis=1) - p0
         d[:, 3:] = matrices_to_rotvecs(goal.R[ik] @ R0.T)
-        imgs.append(_resize(frame.rgb, size))
+        imgs.append(np.concatenate([_resize(f.rgb, size) for f in frames], axis=2))
         poses.append(pose[i0])
         deltas.append(d)
         times.append(float(frame.t))
@@ -328,7 +374,7 @@ def _read_config(cfg_path: Path, fmt: str = CHECKPOINT_FORMAT) -> tuple[dict, Vi
         raise CheckpointError(cfg_path, "config", "missing or not an object")
     cfg = VisionPolicyConfig(
         image_size=_field(c, "image_size", int, cfg_path, positive=True),
-        camera=_field(c, "camera", str, cfg_path),
+        camera=_camera_field(c, cfg_path),
         horizon=_field(c, "horizon", int, cfg_path, positive=True),
         action_dt=_field(c, "action_dt", float, cfg_path, positive=True),
         channels=tuple(int(x) for x in _field(c, "channels", list, cfg_path, positive=True)),
@@ -353,6 +399,15 @@ def _read_config(cfg_path: Path, fmt: str = CHECKPOINT_FORMAT) -> tuple[dict, Vi
         raise CheckpointError(cfg_path, "weights", f"expected a file name beside {CONFIG_FILE}, "
                                                    f"got {conf['weights']!r}")
     return conf, cfg
+
+
+def _camera_field(c: dict, cfg_path: Path) -> str:
+    camera = _field(c, "camera", str, cfg_path)
+    try:
+        camera_names(camera)
+    except ValueError as exc:
+        raise CheckpointError(cfg_path, "config.camera", str(exc)) from None
+    return camera
 
 
 def load_checkpoint(path: str | os.PathLike):
@@ -418,7 +473,7 @@ class VisionGlobalPolicy:
         self.model = model
         self.threads = int(threads)
         self.image_size = cfg.image_size
-        self.cameras = (cfg.camera,)
+        self.cameras = camera_names(cfg.camera)
         self.action_dt = cfg.action_dt
         self.train_seeds: list[int] | None = None  # layout seeds of the training demos, if known
 
@@ -455,14 +510,16 @@ class VisionGlobalPolicy:
         return self._chunk(obs, out, phi)
 
     def _image_pose(self, obs: dict):
-        """The network's image (1, 3, S, S) and pose (1, 9) inputs of ``obs``."""
+        """The network's image (1, 3 x cameras, S, S) and pose (1, 9) inputs of ``obs``."""
         torch = _torch()
         cfg = self.cfg
         images = obs.get("images") or {}
-        if cfg.camera not in images:
-            raise ValueError(f"observation has no {cfg.camera!r} image (cameras: "
+        missing = [c for c in self.cameras if c not in images]
+        if missing:
+            raise ValueError(f"observation has no {missing[0]!r} image (cameras: "
                              f"{sorted(images)})")
-        rgb = _resize(np.asarray(images[cfg.camera]["rgb"]), cfg.image_size)
+        rgb = np.concatenate([_resize(np.asarray(images[c]["rgb"]), cfg.image_size)
+                              for c in self.cameras], axis=2)
         img = torch.from_numpy(rgb.astype(np.float32) / 255.0 - 0.5).permute(2, 0, 1)[None]
         tcp = np.asarray(obs["tcp_pose"], float)
         return img, torch.from_numpy(pose_features(tcp, cfg))
@@ -486,7 +543,8 @@ class VisionGlobalPolicy:
 
 # -- training -------------------------------------------------------------------------------------
 def _shift(img, px: int, gen):
-    """Random translation of a batch (B, 3, H, W) by up to ``px`` pixels (edge padding)."""
+    """Random translation of a batch (B, C, H, W) by up to ``px`` pixels (edge padding; all
+    channels of an image, i.e. all its cameras, by the same shift)."""
     torch = _torch()
     if px <= 0:
         return img
@@ -538,6 +596,7 @@ def train_vision_policy(demo_dir: str | os.PathLike, out_dir: str | os.PathLike,
 
     s = settings
     t0 = time.perf_counter()
+    camera_names(s.camera)  # a bad name fails before any work
     if candidate_every < 0:
         raise ValueError(f"candidate_every must be >= 0, got {candidate_every}")
     chosen_epochs = candidate_epochs(s.epochs, candidate_every) if candidate_every else []

@@ -27,9 +27,10 @@ ROOT = Path(__file__).resolve().parents[1]
 SIZE = 32
 
 
-def _tiny_demo(path: Path, seed: int, duration: float = 2.0) -> None:
+def _tiny_demo(path: Path, seed: int, duration: float = 2.0, wrist: bool = False) -> None:
     """A synthetic episode: the TCP moves 6 cm along +x at 3 cm/s (1 kHz state) while a red
-    square in the 15 Hz global image moves with it."""
+    square in the 15 Hz global image moves with it (``wrist``: and a wrist image at the same
+    times whose brightness falls with time)."""
     rng = np.random.default_rng(seed)
     meta = {"task": "push-and-flip", "backend": "pybullet", "seed": seed, "parameters": {}}
     w = EpisodeWriter(path, meta)
@@ -46,6 +47,9 @@ def _tiny_demo(path: Path, seed: int, duration: float = 2.0) -> None:
         c = int(4 + 20 * t / duration)
         rgb[12:20, c:c + 8] = (220, 40, 40)
         w.add_image("global", t, rgb, None, np.eye(3), np.array([1, 0, 0.5, 1, 0, 0, 0.0]), "test")
+        if wrist:
+            w.add_image("wrist", t, np.full((SIZE, SIZE, 3), 200 - 60 * k // 15, np.uint8), None,
+                        np.eye(3), np.array([0.5, 0, 0.2, 1, 0, 0, 0.0]), "test")
     w.finish(True, {"push": 0.0, "flip": 0.0})
 
 
@@ -91,6 +95,51 @@ def test_smoke_training_one_epoch_gives_a_loadable_policy_with_chunk_and_phi(dem
     assert conf["action_targets"] == conf["training"]["targets"] == rep["targets"] == "commanded"
     with pytest.raises(ValueError, match="no 'global' image"):
         pol({"t": 0.0, "tcp_pose": tcp, "images": {}})
+
+
+def test_two_cameras_get_one_tower_each_and_both_reach_the_output(tmp_path):
+    """``--camera global+wrist``: the dataset stacks both images along the channels, the net has
+    a second tower, and the wrist image changes the chunk (it is not ignored); a single-camera
+    net keeps the parameter names of the shipped checkpoints."""
+    import torch
+
+    from fp_adapter.vision_policy import VisionMotorNet, VisionPolicyConfig, camera_names
+
+    assert camera_names("global+wrist") == ("global", "wrist")
+    for bad in ("", "global+", "wrist+wrist"):
+        with pytest.raises(ValueError, match="names joined by"):
+            camera_names(bad)
+    d = tmp_path / "demos"
+    d.mkdir()
+    for k in range(2):
+        _tiny_demo(d / episode_filename(k), seed=k, wrist=True)
+    data = build_dataset(list_episodes(d), horizon=5, dt=0.1, size=SIZE, camera="global+wrist")
+    assert data["images"].shape == (62, SIZE, SIZE, 6)
+    assert data["images"][0, 0, 0, 3] == 200 and data["images"][0, 14, 14, 0] == 220
+    (tmp_path / "g").mkdir()
+    _tiny_demo(tmp_path / "g" / episode_filename(0), seed=0)
+    with pytest.raises(KeyError, match="no camera 'wrist'"):
+        build_dataset(list_episodes(tmp_path / "g"), 5, 0.1, SIZE, camera="global+wrist")
+    out = tmp_path / "ck"
+    train_vision_policy(d, out, TrainSettings(epochs=1, horizon=5, image_size=SIZE, threads=1,
+                                              val_fraction=0.0, camera="global+wrist"),
+                        progress=False)
+    pol = VisionGlobalPolicy.from_checkpoint(out)
+    assert pol.cameras == ("global", "wrist")
+    assert any(k.startswith("extra_convs.0.") for k in pol.model.state_dict())
+    tcp = np.array([0.5, 0.0, 0.1, 0.0, 1.0, 0.0, 0.0])
+    g = np.full((SIZE, SIZE, 3), 90, np.uint8)
+    a = pol({"t": 0.0, "tcp_pose": tcp, "images": {"global": {"rgb": g},
+                                                   "wrist": {"rgb": np.zeros_like(g)}}})
+    b = pol({"t": 0.0, "tcp_pose": tcp, "images": {"global": {"rgb": g},
+                                                   "wrist": {"rgb": np.full_like(g, 255)}}})
+    assert not np.allclose(a["phi"], b["phi"])
+    with pytest.raises(ValueError, match="no 'wrist' image"):
+        pol({"t": 0.0, "tcp_pose": tcp, "images": {"global": {"rgb": g}}})
+    one = VisionMotorNet(VisionPolicyConfig(image_size=SIZE))
+    assert not any(k.startswith("extra_convs") for k in one.state_dict())
+    with pytest.raises(ValueError, match="expected 3 image channels"):
+        one(torch.zeros(1, 6, SIZE, SIZE), torch.zeros(1, 9))
 
 
 @pytest.fixture(scope="module")
