@@ -28,13 +28,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without install
 
-from fp_adapter.evaluation import (  # noqa: E402
-    EvalSpec,
-    run_eval,
-    stage_line,
-    summary_view,
-    write_results,
-)
+from fp_adapter.evaluation import run_eval, stage_line, summary_view, write_results  # noqa: E402
+from fp_adapter.run_spec import RunSpec  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = ROOT / "plugins" / "checkpoints" / "local_force_push-and-flip"
@@ -88,11 +83,11 @@ def main(argv: list[str] | None = None) -> int:
     if not (local / "config.json").is_file():
         print(f"no local-policy checkpoint in {local}: run with --train", file=sys.stderr)
         return 2
-    spec = EvalSpec(task="push-and-flip", policy=args.policy, method="force-policy",
-                    backend="pybullet", local=str(local), trials=args.trials, seed=args.seed,
-                    workers=args.workers, video=args.video,
-                    latency_s=None if args.latency < 0 else args.latency,
-                    local_latency_s=None if args.local_latency < 0 else args.local_latency)
+    spec = RunSpec(task="push-and-flip", policy=args.policy, method="force-policy",
+                   backend="pybullet", local=str(local), trials=args.trials, seed=args.seed,
+                   workers=args.workers, video=args.video,
+                   latency_s=None if args.latency < 0 else args.latency,
+                   local_latency_s=None if args.local_latency < 0 else args.local_latency)
     res = run_eval(spec, on_trial=None if args.json else _print_trial)
     written = write_results(res, args.out)
     if args.json:

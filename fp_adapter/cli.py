@@ -389,47 +389,140 @@ def plugins_cmd(as_json: bool) -> None:
     click.echo(f"plug-in commands: {', '.join(plugin_cmds) or '-'}")
 
 
+# -- the options of a run (fp_adapter.run_spec.RunSpec), shared by wrap and eval ---------------
+def _run_options(f):
+    """The options of ``wrap`` and ``eval`` that describe the run itself (every field of
+    :class:`~fp_adapter.run_spec.RunSpec` but the policy, the trial count and the executor)."""
+    for decorator in reversed((
+            click.option("--task", default="push-and-flip", show_default=True,
+                         help="Task name (see `fp-adapter tasks`); 'flip' = push-and-flip."),
+            click.option("--backend", default="pybullet", show_default=True,
+                         help="Simulation backend (pybullet, sapien, or a plug-in's)."),
+            click.option("--option", "options", multiple=True, metavar="KEY=VALUE",
+                         help="Passed to the policy's factory (PolicyContext.options); "
+                              "repeatable."),
+            click.option("--local", "local_ckpt", default=None, metavar="CKPT",
+                         help="Local force policy checkpoint (`fp-adapter train`): method "
+                              "force-policy."),
+            click.option("--method", type=click.Choice(METHODS), default=None,
+                         help="global: the global policy alone, sequential execution; "
+                              "global+scheduler; force-policy [default: force-policy with "
+                              "--local, else global+scheduler]."),
+            click.option("--seed", type=int, default=20000, show_default=True,
+                         help="Trial k uses layout seed SEED + k (held-out test seeds by "
+                              "default; a warning when they overlap the demonstrations of a "
+                              "trained component in use)."),
+            click.option("--variant", default="default", show_default=True,
+                         help="Object variant of the task (generalisation; see `fp-adapter "
+                              "tasks --json`)."),
+            click.option("--push", "push_force", default=None, metavar="FX,FY,FZ",
+                         help="Scripted external push on the arm during contact (N, world "
+                              "axes)."),
+            click.option("--push-duration", type=click.FloatRange(0.001, 60.0), default=0.5,
+                         show_default=True, help="s"),
+            click.option("--push-delay", type=click.FloatRange(0.0, 60.0), default=0.5,
+                         show_default=True, help="s after the trigger"),
+            click.option("--push-trigger", default="contact", show_default=True,
+                         help="contact, phase:<name> or time"),
+            click.option("--push-link", default=None,
+                         help="Robot link pushed [default: a forearm link]."),
+            click.option("--latency", "latency_s", type=click.FloatRange(0.0, 10.0), default=None,
+                         help="Inject the global inference latency (s) on the simulated clock "
+                              "[default: the measured wall time of each call]."),
+            click.option("--local-latency", "local_latency_s", type=click.FloatRange(0.0, 1.0),
+                         default=None, help="Inject the local inference latency (s) [default: "
+                                            "measured]."),
+            click.option("--deadline", "deadline_s",
+                         type=click.FloatRange(0.0, 600.0, min_open=True), default=1.0,
+                         show_default=True,
+                         help="Validation deadline (s) of the first inference."),
+            click.option("--image-size", type=click.IntRange(16, 1024), default=None,
+                         help="Square camera renders in px [default: the policy's image_size, "
+                              "else 128]."),
+            click.option("--max-seconds", type=click.FloatRange(0.1, 600.0), default=None,
+                         help="Cap on simulated seconds per trial [default: the task's "
+                              "duration]."),
+            click.option("--demos", type=click.Path(exists=True, file_okay=False), default=None,
+                         help="Demonstrations whose contact-force band the plots and "
+                              "in_band_fraction use."),
+            click.option("--router", type=click.Choice(["contact-gated", "paper"]),
+                         default="contact-gated", show_default=True,
+                         help="contact-gated: no force axes while the measured contact force is "
+                              "below the gate (a departure from the paper, see "
+                              "docs/evaluation.md); paper: the mask alone (the ablation)."),
+            click.option("--contact-gate", "contact_gate_n",
+                         type=click.FloatRange(0.0, 500.0, min_open=True), default=None,
+                         help="Gate of the contact-gated router (N) [default: 1]."),
+            click.option("--stiffness", default=None, metavar="K1,...,K6",
+                         help="Override the task's Cartesian impedance (N/m x3, N*m/rad x3, TCP "
+                              "axes)."),
+            click.option("--max-contact-wrench", default=None, metavar="W1,...,W6",
+                         help="Override the task's max contact wrench (N x3, N*m x3, "
+                              "force-frame axes)."),
+            click.option("--force-axis-speed", default=None, metavar="V,W",
+                         help="Override the task's force-axis speed cap (m/s, rad/s)."),
+            click.option("--video", is_flag=True, help="Save an annotated mp4 per trial."))):
+        f = decorator(f)
+    return f
+
+
+def _run_spec(policy: str | None, policy_name: str | None, trials: int, run: dict,
+              workers: int = 1, executor: str = "local"):
+    """The :class:`~fp_adapter.run_spec.RunSpec` of the :func:`_run_options` values ``run``."""
+    from fp_adapter.run_spec import RunSpec, parse_options
+
+    disturbance = None
+    if run["push_force"] is not None:
+        try:
+            force = tuple(float(x) for x in run["push_force"].split(","))
+        except ValueError:
+            raise click.BadParameter(f"{run['push_force']!r}: expected FX,FY,FZ in N",
+                                     param_hint="--push") from None
+        disturbance = {"force": force, "duration_s": run["push_duration"],
+                       "delay_s": run["push_delay"], "trigger": run["push_trigger"]}
+        if run["push_link"]:
+            disturbance["link"] = run["push_link"]
+    return RunSpec(
+        task=run["task"], policy=policy, policy_name=policy_name, method=run["method"],
+        backend=run["backend"], local=run["local_ckpt"], trials=trials, seed=run["seed"],
+        workers=workers, executor=executor, variant=run["variant"],
+        options=parse_options(run["options"]), latency_s=run["latency_s"],
+        local_latency_s=run["local_latency_s"], deadline_s=run["deadline_s"],
+        image_size=run["image_size"], max_seconds=run["max_seconds"], disturbance=disturbance,
+        demos=run["demos"], video=run["video"], contact_gate_n=run["contact_gate_n"],
+        router=run["router"],
+        controller_limits=_limit_overrides(run["stiffness"], run["max_contact_wrench"],
+                                           run["force_axis_speed"]))
+
+
+def _write_eval(res: dict, out_dir: str, overwrite: bool) -> dict:
+    """Write an evaluation's files (:func:`fp_adapter.evaluation.write_results`) and warn on
+    stderr about overlapping seeds and a renamed result."""
+    from fp_adapter.evaluation import write_results
+
+    written = write_results(res, out_dir, overwrite=overwrite)
+    if "renamed_from" in written:
+        click.echo(f"fp-adapter: warning: {written['renamed_from']} exists: wrote "
+                   f"{written['result']} instead (--overwrite replaces it)", err=True)
+    return written
+
+
 @cli.command("wrap")
 @click.argument("file", required=False)
 @click.option("--policy", "policy_name", default=None,
               help="Which policy of FILE to run (when it has several), or, without FILE, the "
                    "name of an installed policy.")
-@click.option("--task", default="push-and-flip", show_default=True,
-              help="Task name (see `fp-adapter tasks`); 'flip' = push-and-flip.")
-@click.option("--backend", default="pybullet", show_default=True,
-              help="Simulation backend (pybullet, sapien, or a plug-in's).")
-@click.option("--local", "local_ckpt", default=None, metavar="CKPT",
-              help="Local force policy checkpoint (`fp-adapter train`): runs method force-policy.")
-@click.option("--method", type=click.Choice(METHODS), default=None,
-              help="[default: force-policy with --local, else global+scheduler]")
 @click.option("--trials", type=click.IntRange(1, 10000), default=1, show_default=True)
-@click.option("--seed", type=int, default=20000, show_default=True,
-              help="Trial k uses layout seed SEED + k (held-out test seeds by default; a warning "
-                   "when they overlap the demonstrations of a trained component in use).")
-@click.option("--latency", "latency_s", type=click.FloatRange(0.0, 10.0), default=None,
-              help="Inject this inference latency (s) on the simulated clock [default: the "
-                   "measured wall time of each call].")
-@click.option("--local-latency", "local_latency_s", type=click.FloatRange(0.0, 1.0), default=None,
-              help="Inject the local policy's latency (s) on the simulated clock [default: "
-                   "measured].")
-@click.option("--deadline", "deadline_s", type=click.FloatRange(0.0, 600.0, min_open=True),
-              default=1.0, show_default=True,
-              help="Validation deadline (s) of the first inference (the scheduler's deadline).")
-@click.option("--option", "options", multiple=True, metavar="KEY=VALUE",
-              help="Passed to the policy's factory (PolicyContext.options); repeatable.")
-@click.option("--image-size", type=click.IntRange(16, 1024), default=None,
-              help="Square camera renders in px [default: the policy's image_size, else 128].")
-@click.option("--max-seconds", type=click.FloatRange(0.1, 600.0), default=None,
-              help="Cap on simulated seconds per trial [default: the task's duration].")
+@_run_options
 @click.option("--save-plugin", type=click.Path(file_okay=False), default=None,
               help="Validate FILE, then write an installable plug-in package (pyproject with the "
                    "fp_adapter entry point) into this directory instead of running trials.")
+@click.option("--out", "out_dir", type=click.Path(file_okay=False), default=None,
+              help="Also write the result files as `fp-adapter eval` does (JSON, traces, plots, "
+                   "videos) [default: none; --video needs it].")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
-def wrap_cmd(file: str | None, policy_name: str | None, task: str, backend: str,
-             local_ckpt: str | None, method: str | None, trials: int, seed: int,
-             latency_s: float | None, local_latency_s: float | None,
-             deadline_s: float, options: tuple[str, ...], image_size: int | None,
-             max_seconds: float | None, save_plugin: str | None, as_json: bool) -> None:
+def wrap_cmd(file: str | None, policy_name: str | None, trials: int, save_plugin: str | None,
+             out_dir: str | None, as_json: bool, **run: object) -> None:
     """Run the policy in FILE as the global plug-in of TASK and print stage-wise results.
 
     FILE is a plug-in file: it implements the hook fp_register_global_policies, or holds one
@@ -437,29 +530,35 @@ def wrap_cmd(file: str | None, policy_name: str | None, task: str, backend: str,
     predict_action_chunk; an infer(obs) client; a function of obs). The policy is validated on
     one observation first (deadline, chunk shape, finite values, increasing time stamps), then
     runs at 1 kHz through the scheduler and the hybrid controller; with --local the local force
-    policy joins it (method force-policy). JSON keys as the evaluation: task,
-    backend, method, policy, privileged, trials, stages, final, success_rate, the task's
-    metrics (pushed_distance_cm for the flip), max_contact_force_n, faults, scheduler_faults,
-    per_trial, note, plugin, validation, phi_source, seed_warning, global_inference_failures,
-    local_inference_errors, policy_stops (and the local policy's keys with --local).
+    policy joins it (method force-policy). The trials are a one-worker `fp-adapter eval` with the
+    same options; JSON keys those of the evaluation's result (fp_adapter.results.EvalResult).
     """
     if save_plugin is not None:
         _check_new_dir(save_plugin, "--save-plugin")
-    from fp_adapter.wrap import WrapRequest, parse_options, wrap
+    if out_dir is not None:
+        _check_output_dir(out_dir)
+    elif run["video"]:
+        raise click.UsageError("--video needs --out DIR (where the mp4 files go)")
+    from fp_adapter.evaluation import drop_arrays
+    from fp_adapter.wrap import wrap
 
-    req = WrapRequest(file=file, policy=policy_name, task=task, backend=backend,
-                      local=local_ckpt, method=method, trials=trials, seed=seed,
-                      latency_s=latency_s, local_latency_s=local_latency_s,
-                      deadline_s=deadline_s, options=parse_options(options),
-                      image_size=image_size, max_seconds=max_seconds, save_plugin=save_plugin)
+    spec = _run_spec(file if file is not None else policy_name,
+                     policy_name if file is not None else None, trials, run)
+    done = [0]
 
-    def on_trial(k: int, r: dict) -> None:
+    def on_trial(r: dict) -> None:
+        done[0] += 1
         if not as_json:
             st = ", ".join(f"{n} {v:g}" for n, v in r["stages"].items())
-            click.echo(f"trial {k + 1}/{trials} (seed {r['seed']}): {st}; "
+            click.echo(f"trial {done[0]}/{trials} (seed {r['seed']}): {st}; "
                        f"{r['sim_s']:.1f} s simulated in {r['wall_s']:.1f} s", err=True)
 
-    res = wrap(req, on_trial=on_trial)
+    res = wrap(spec, save_plugin=save_plugin, on_trial=on_trial)
+    if "package" not in res:
+        if out_dir is not None:
+            res["files"] = _write_eval(res, out_dir, overwrite=False)
+        else:
+            drop_arrays(res)
     if res.get("seed_warning"):
         click.echo(f"fp-adapter: warning: {res['seed_warning']}", err=True)
     if as_json:
@@ -824,22 +923,17 @@ def train_cmd(ctx: click.Context, directory: str, out_dir: str, epochs: int, bat
         _selection_spec(ctx, "local", select, ("select_policy", "select_options"))
     phi_source = None
     if global_file is not None:
-        from pathlib import Path
-
         from fp_adapter.demonstrations import list_episodes, load_episode
-        from fp_adapter.global_policy import PolicyContext
         from fp_adapter.local_dataset import PolicyPhi
-        from fp_adapter.plugin_manager import make_plugin_manager
-        from fp_adapter.wrap import find_policy
+        from fp_adapter.run_spec import RunSpec, build_policy
 
         eps = list_episodes(directory)
         if not eps:
             raise click.ClickException(f"{directory}: no episode files (episode_*.h5)")
         first = load_episode(eps[0])
-        cand, _, _ = find_policy(global_file, None, make_plugin_manager())
-        adapter = cand.build(PolicyContext(task=first.task, backend=first.backend,
-                                           options=parse_options(global_options),
-                                           plugin_path=Path(global_file), seed=seed))
+        cand, _, _, _, adapter = build_policy(RunSpec(
+            task=first.task, backend=first.backend, policy=global_file,
+            options=parse_options(global_options), seed=seed))
         phi_source = PolicyPhi(adapter, f"{global_file}: {cand.describe()}")
     cfg = TrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, val_fraction=val_fraction,
                       seed=seed, threads=threads, label_method=label_method, targets=targets)
@@ -893,126 +987,52 @@ def bench_local_policy_cmd(ckpt: str | None, steps: int, threads: int, loaded: b
 
 
 @cli.command("eval")
-@click.option("--task", required=True, help="Task name (see `fp-adapter tasks`); 'flip' = "
-                                            "push-and-flip.")
-@click.option("--backend", default="pybullet", show_default=True,
-              help="Simulation backend (pybullet, sapien, or a plug-in's).")
 @click.option("--policy", required=True,
               help="Global policy: a plug-in FILE.py, an installed policy's name, or a reference "
                    "plug-in: scripted-privileged, vision-global, vision-force-global, "
                    "foar-global.")
 @click.option("--policy-name", default=None, help="Which policy of the file, when it has several.")
-@click.option("--option", "options", multiple=True, metavar="KEY=VALUE",
-              help="Passed to the policy's factory; repeatable.")
-@click.option("--local", "local_ckpt", default=None, metavar="CKPT",
-              help="Local force policy checkpoint (method force-policy).")
-@click.option("--method", type=click.Choice(METHODS), default=None,
-              help="global: the global policy alone, sequential execution; global+scheduler; "
-                   "force-policy [default: force-policy with --local, else global+scheduler].")
 @click.option("--trials", type=click.IntRange(1, 10000), default=10, show_default=True)
-@click.option("--seed", type=int, default=20000, show_default=True,
-              help="Trial k uses layout seed SEED + k (held out: demos use lower seeds).")
 @click.option("--workers", type=click.IntRange(1, 256), default=1, show_default=True,
               help="Parallel trial processes (or Ray actors).")
 @click.option("--executor", type=click.Choice(["local", "ray"]), default="local",
               show_default=True, help="local: processes on this machine; ray: a Ray cluster "
                                       "(pip install 'fp-adapter[ray]'; RAY_ADDRESS).")
-@click.option("--variant", default="default", show_default=True,
-              help="Object variant of the task (generalisation; see `fp-adapter tasks --json`).")
-@click.option("--push", "push_force", default=None, metavar="FX,FY,FZ",
-              help="Scripted external push on the arm during contact (N, world axes).")
-@click.option("--push-duration", type=click.FloatRange(0.001, 60.0), default=0.5,
-              show_default=True, help="s")
-@click.option("--push-delay", type=click.FloatRange(0.0, 60.0), default=0.5, show_default=True,
-              help="s after the trigger")
-@click.option("--push-trigger", default="contact", show_default=True,
-              help="contact, phase:<name> or time")
-@click.option("--push-link", default=None, help="Robot link pushed [default: a forearm link].")
-@click.option("--latency", "latency_s", type=click.FloatRange(0.0, 10.0), default=None,
-              help="Inject the global inference latency (s) [default: measured].")
-@click.option("--local-latency", "local_latency_s", type=click.FloatRange(0.0, 1.0), default=None,
-              help="Inject the local inference latency (s) [default: measured].")
-@click.option("--image-size", type=click.IntRange(16, 1024), default=None,
-              help="Square camera renders in px [default: the policy's image_size, else 128].")
-@click.option("--max-seconds", type=click.FloatRange(0.1, 600.0), default=None,
-              help="Cap on simulated seconds per trial [default: the task's duration].")
-@click.option("--demos", type=click.Path(exists=True, file_okay=False), default=None,
-              help="Demonstrations whose contact-force band the plots and in_band_fraction use.")
-@click.option("--router", type=click.Choice(["contact-gated", "paper"]), default="contact-gated",
-              show_default=True,
-              help="contact-gated: no force axes while the measured contact force is below the "
-                   "gate (a departure from the paper, see docs/evaluation.md); paper: the mask "
-                   "alone (the ablation).")
-@click.option("--contact-gate", "contact_gate_n", type=click.FloatRange(0.0, 500.0, min_open=True),
-              default=None, help="Gate of the contact-gated router (N) [default: 1].")
-@click.option("--stiffness", default=None, metavar="K1,...,K6",
-              help="Override the task's Cartesian impedance (N/m x3, N*m/rad x3, TCP axes).")
-@click.option("--max-contact-wrench", default=None, metavar="W1,...,W6",
-              help="Override the task's max contact wrench (N x3, N*m x3, force-frame axes).")
-@click.option("--force-axis-speed", default=None, metavar="V,W",
-              help="Override the task's force-axis speed cap (m/s, rad/s).")
-@click.option("--video", is_flag=True, help="Save an annotated mp4 per trial.")
+@_run_options
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), default="results",
               show_default=True, help="Results directory (JSON, traces, plots, videos).")
 @click.option("--overwrite", is_flag=True,
               help="Replace an existing result of the same name [default: keep it and write this "
                    "one as <name>__run2.json, with a warning].")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
-def eval_cmd(task: str, backend: str, policy: str, policy_name: str | None,
-             options: tuple[str, ...], local_ckpt: str | None, method: str | None, trials: int,
-             seed: int, workers: int, executor: str, variant: str, push_force: str | None,
-             push_duration: float, push_delay: float, push_trigger: str, push_link: str | None,
-             latency_s: float | None, local_latency_s: float | None, image_size: int | None,
-             max_seconds: float | None, demos: str | None, router: str,
-             contact_gate_n: float | None, stiffness: str | None,
-             max_contact_wrench: str | None, force_axis_speed: str | None, video: bool,
-             out_dir: str, overwrite: bool, as_json: bool) -> None:
+def eval_cmd(policy: str, policy_name: str | None, trials: int, workers: int, executor: str,
+             out_dir: str, overwrite: bool, as_json: bool, **run: object) -> None:
     """Evaluate METHOD on TASK: stage-wise success over TRIALS held-out seeds, in parallel.
 
     Writes OUT/<task>__<backend>__<method>__<policy>[...].json (<policy>: the reference or
     installed name, or the plug-in file's stem; never overwritten without --overwrite; keys:
-    task, backend, method, policy, policy_label, phi_source, seed_warning,
-    global_inference_failures, local_inference_errors, local_latency_ms, trials, seed,
-    stage_names, stages (accumulated stage-wise success, half credit as
-    the paper), final, ci95 (95% CI per stage, as the paper's supplementary table),
+    those of fp_adapter.results.EvalResult: task, backend, method, policy, policy_label,
+    phi_source, seed_warning, global_inference_failures, local_inference_errors,
+    local_latency_ms, trials, seed, stage_names, stages (accumulated stage-wise success, half
+    credit as the paper), final, ci95 (95% CI per stage, as the paper's supplementary table),
     success_rate, pushed_distance_cm (+ _std, _max; flip), max_contact_force_n, faults,
     scheduler_faults, free_space_engagements, controller_limits (the task's impedance, max
     contact wrench and speed cap, or the --stiffness / --max-contact-wrench / --force-axis-speed
     overrides), router, contact_gate_n, local_authority_fraction, local, local_labels,
     local_train_backend, variant, disturbance, in_band_fraction (with --demos), per_trial,
-    command), a 50 Hz trace
-    per trial, a force-profile plot and, with --video, an mp4 per trial. `fp-adapter report OUT`
-    turns a directory of results into the paper's tables.
+    command), a 50 Hz trace per trial, a force-profile plot and, with --video, an mp4 per trial.
+    `fp-adapter report OUT` turns a directory of results into the paper's tables.
     """
-    from fp_adapter.evaluation import EvalSpec, run_eval, stage_line, summary_view, write_results
-    from fp_adapter.wrap import parse_options
+    from fp_adapter.evaluation import run_eval, stage_line, summary_view
 
     _check_output_dir(out_dir)
-    method = method or ("force-policy" if local_ckpt else "global+scheduler")
-    disturbance = None
-    if push_force is not None:
-        try:
-            force = tuple(float(x) for x in push_force.split(","))
-        except ValueError:
-            raise click.BadParameter(f"{push_force!r}: expected FX,FY,FZ in N",
-                                     param_hint="--push") from None
-        disturbance = {"force": force, "duration_s": push_duration, "delay_s": push_delay,
-                       "trigger": push_trigger}
-        if push_link:
-            disturbance["link"] = push_link
-    spec = EvalSpec(task=task, policy=policy, method=method, backend=backend, local=local_ckpt,
-                    trials=trials, seed=seed, workers=workers, executor=executor,
-                    variant=variant, options=parse_options(options), policy_name=policy_name,
-                    latency_s=latency_s, local_latency_s=local_latency_s,
-                    image_size=image_size, max_seconds=max_seconds, disturbance=disturbance,
-                    demos=demos, video=video, contact_gate_n=contact_gate_n, router=router,
-                    controller_limits=_limit_overrides(stiffness, max_contact_wrench,
-                                                       force_axis_speed))
+    spec = _run_spec(policy, policy_name, trials, run, workers, executor)
     bar = None
     if not as_json:
         from tqdm import tqdm
 
-        bar = tqdm(total=trials, desc=f"{task} {method}", unit="trial", file=sys.stderr)
+        bar = tqdm(total=trials, desc=f"{spec.task} {spec.method}", unit="trial",
+                   file=sys.stderr)
 
     def on_trial(r: dict) -> None:
         if bar is not None:
@@ -1025,12 +1045,9 @@ def eval_cmd(task: str, backend: str, policy: str, policy_name: str | None,
     finally:
         if bar is not None:
             bar.close()
-    written = write_results(res, out_dir, overwrite=overwrite)
+    written = _write_eval(res, out_dir, overwrite)
     if res.get("seed_warning"):
         click.echo(f"fp-adapter: warning: {res['seed_warning']}", err=True)
-    if "renamed_from" in written:
-        click.echo(f"fp-adapter: warning: {written['renamed_from']} exists: wrote "
-                   f"{written['result']} instead (--overwrite replaces it)", err=True)
     if as_json:
         click.echo(json.dumps({**summary_view(res), "files": written}))
         return
@@ -1041,7 +1058,7 @@ def eval_cmd(task: str, backend: str, policy: str, policy_name: str | None,
 
 def _limit_overrides(stiffness: str | None, max_contact_wrench: str | None,
                      force_axis_speed: str | None) -> dict | None:
-    """The ``EvalSpec.controller_limits`` of the eval options (None: the task's limits)."""
+    """The ``RunSpec.controller_limits`` of the run options (None: the task's limits)."""
     out = {}
     for opt, key, value in (("--stiffness", "stiffness", stiffness),
                             ("--max-contact-wrench", "max_contact_wrench", max_contact_wrench),

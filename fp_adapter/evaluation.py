@@ -1,14 +1,16 @@
 """``fp-adapter eval``: stage-wise evaluation of a method on a task, trials in parallel processes.
 
-An :class:`EvalSpec` names the task (and object ``variant``), the backend, the global policy (a
-plug-in file or an installed policy name; the reference plug-ins by name, see
-:data:`REFERENCE_POLICIES`), the method (:data:`fp_adapter.rollout.METHODS`) and, for
-``force-policy``, the local-policy checkpoint. Trial ``k`` uses layout seed ``seed + k``: use seeds
-the demonstrations did not (the collection commands in the README use 500-3100; evaluations
-start at 20000).
+A :class:`~fp_adapter.run_spec.RunSpec` (``EvalSpec`` here) names the task (and object
+``variant``), the backend, the global policy (a plug-in file or an installed policy name; the
+reference plug-ins by name, see :data:`REFERENCE_POLICIES`), the method
+(:data:`fp_adapter.rollout.METHODS`) and, for ``force-policy``, the local-policy checkpoint, with
+every other option of the run (:mod:`fp_adapter.run_spec`). Trial ``k`` uses layout seed
+``seed + k``: use seeds the demonstrations did not (the collection commands in the README use
+500-3100; evaluations start at 20000).
 
 Execution (:func:`run_eval`): ``workers`` processes (``spawn``), each building the policy, the
-local policy and the simulator once and running its share of the seeds; ``executor="ray"`` runs
+local policy and the simulator once (:func:`fp_adapter.run_spec.build_run`), validating them on
+the first seed within ``deadline_s`` and running its share of the seeds; ``executor="ray"`` runs
 the same workers as Ray actors (``pip install 'fp-adapter[ray]'``; ``ray.init()`` joins the
 cluster named by ``RAY_ADDRESS`` or starts a local one). Results do not depend on the number of
 workers when the latencies are injected (``latency_s`` / ``local_latency_s``); with measured
@@ -44,129 +46,45 @@ import os
 import shlex
 import sys
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from fp_adapter.rollout import METHODS, RolloutConfig, resolve_task, summarize
-from fp_adapter.router import DEFAULT_CONTACT_GATE_N, DEFAULT_ROUTER, PAPER, router_config
+from fp_adapter.results import EvalResult
+from fp_adapter.rollout import resolve_task, summarize
+from fp_adapter.router import DEFAULT_CONTACT_GATE_N, DEFAULT_ROUTER, PAPER
+from fp_adapter.run_spec import (
+    EXECUTORS,
+    REFERENCE_POLICIES,
+    REPO,
+    VIDEO_CAMERA,
+    RunSpec,
+    policy_label,
+    resolve_policy_file,
+)
 from fp_adapter.seeds import overlap_warning
 
 __all__ = [
     "EvalSpec",
+    "RunSpec",
     "REFERENCE_POLICIES",
     "EXECUTORS",
     "run_eval",
     "write_results",
+    "drop_arrays",
     "result_name",
     "resolve_policy_file",
     "policy_label",
 ]
 
-REPO = Path(__file__).resolve().parents[1]
-#: Names of the reference global-policy plug-ins shipped in ``plugins/``.
-REFERENCE_POLICIES = {"scripted-privileged": REPO / "plugins" / "scripted_global.py",
-                      "vision-global": REPO / "plugins" / "vision_global.py",
-                      "vision-force-global": REPO / "plugins" / "vision_force_global.py",
-                      "foar-global": REPO / "plugins" / "foar_global.py"}
-EXECUTORS = ("local", "ray")
-VIDEO_CAMERA = "video"
-VIDEO_SIZE = (320, 240)  # px
+#: The one run description: ``EvalSpec`` is :class:`fp_adapter.run_spec.RunSpec` under the name
+#: this module has always used.
+EvalSpec = RunSpec
 
 
-@dataclass(frozen=True)
-class EvalSpec:
-    """One evaluation (see the CLI's help for each field). ``policy``: a plug-in file, an
-    installed policy name or a name of :data:`REFERENCE_POLICIES`; ``policy_name`` picks one of
-    several policies in a file. ``disturbance``: keyword arguments of ``sims.env.Disturbance``
-    (an external push on the arm), or None. ``router``: ``"contact-gated"`` (default) or
-    ``"paper"`` (:func:`fp_adapter.router.router_config`); ``contact_gate_n``: the gate (N) of the
-    contact-gated router (None: 1 N). ``controller_limits``: overrides of the task's
-    :class:`~sims.tasks.base.ContactLimits` fields (``stiffness``, ``max_contact_wrench``,
-    ``max_force_axis_speed``), or None."""
-
-    task: str
-    policy: str
-    method: str = "force-policy"
-    backend: str = "pybullet"
-    local: str | None = None
-    trials: int = 10
-    seed: int = 20000
-    workers: int = 1
-    executor: str = "local"
-    variant: str = "default"
-    options: dict = field(default_factory=dict)
-    policy_name: str | None = None
-    latency_s: float | None = None
-    local_latency_s: float | None = None
-    image_size: int | None = None
-    max_seconds: float | None = None
-    disturbance: dict | None = None
-    demos: str | None = None
-    video: bool = False
-    threads: int = 1
-    contact_gate_n: float | None = None
-    router: str = DEFAULT_ROUTER
-    controller_limits: dict | None = None
-
-    def __post_init__(self) -> None:
-        if self.method not in METHODS:
-            raise ValueError(f"unknown method {self.method!r}; methods are {', '.join(METHODS)}")
-        router_config(self.router, self.contact_gate_n)  # raises for a bad router / gate
-        if self.controller_limits is not None:
-            from fp_adapter.rollout import check_limit_overrides
-
-            check_limit_overrides(self.controller_limits)
-        if (self.method == "force-policy") != (self.local is not None):
-            raise ValueError("method force-policy needs --local CKPT" if self.local is None else
-                             f"--local is only used by method force-policy, not {self.method!r}")
-        if self.executor not in EXECUTORS:
-            raise ValueError(f"unknown executor {self.executor!r}; executors are "
-                             f"{', '.join(EXECUTORS)}")
-        if self.executor == "ray":
-            try:
-                import ray  # noqa: F401
-            except ImportError:
-                raise RuntimeError("--executor ray needs Ray: pip install 'fp-adapter[ray]'"
-                                   ) from None
-        if self.trials < 1 or self.workers < 1:
-            raise ValueError(f"trials and workers must be >= 1, got {self.trials}, {self.workers}")
-        if self.local is not None and not Path(self.local).is_dir():
-            raise FileNotFoundError(f"--local {self.local}: no such checkpoint directory")
-        if self.demos is not None and not Path(self.demos).is_dir():
-            raise FileNotFoundError(f"--demos {self.demos}: no such directory")
-
-
-def resolve_policy_file(policy: str) -> tuple[str | None, str | None]:
-    """``(file, installed_name)`` for the ``--policy`` value: an existing ``.py`` file, a
-    reference plug-in's name (its file), or else an installed policy's name."""
-    p = Path(policy).expanduser()
-    if p.suffix == ".py":
-        if not p.is_file():
-            raise FileNotFoundError(f"--policy {policy}: no such file")
-        return str(p), None
-    if policy in REFERENCE_POLICIES:
-        return str(REFERENCE_POLICIES[policy]), policy
-    return None, policy
-
-
-def policy_label(policy: str, policy_name: str | None = None) -> str:
-    """The name a result is filed under for the ``--policy`` value: a reference plug-in's name
-    (also when given as its file), an installed policy's name, or the plug-in file's stem (with
-    ``-<policy_name>`` when one of several policies in it was chosen), so that two different
-    files never share result names."""
-    p = Path(policy).expanduser()
-    if p.suffix != ".py":
-        return policy
-    for name, ref in REFERENCE_POLICIES.items():
-        if p.resolve() == ref.resolve() and policy_name in (None, name):
-            return name
-    return p.stem if policy_name is None else f"{p.stem}-{policy_name}"
-
-
-def result_name(spec: EvalSpec, policy: str, labels: str | None, local_phi: str | None = None,
+def result_name(spec: RunSpec, policy: str, labels: str | None, local_phi: str | None = None,
                 train_backend: str | None = None) -> str:
     """The file stem of a result: ``task__backend__method__policy[__labels][__phi][__trained-on]
     [__variant][__push][__zero-force]`` (``zero-force``: ``--option zero_force=true``, the
@@ -205,74 +123,32 @@ def _slug(s: str) -> str:
 
 # -- the worker: one policy + local policy + simulator, many seeds -----------------------------
 class _Worker:
-    """Everything one process needs to run trials of ``spec``."""
+    """Everything one process needs to run trials of ``spec``: the run of
+    :func:`fp_adapter.run_spec.build_run`, validated on the spec's first seed."""
 
-    def __init__(self, spec: EvalSpec) -> None:
+    def __init__(self, spec: RunSpec) -> None:
         import torch
 
-        from fp_adapter.global_policy import PolicyContext, validate_policy
-        from fp_adapter.plugin_manager import make_plugin_manager
-        from fp_adapter.robot_interface import SimRobot
-        from fp_adapter.rollout import PrivilegedFeed, first_observation, make_env
-        from fp_adapter.wrap import (
-            find_policy,
-            load_local,
-            local_summary,
-            phi_source,
-            policy_cameras,
-            policy_image_size,
-            seed_sources,
-            validate_local,
-        )
+        from fp_adapter.run_spec import build_run, phi_source, seed_sources
 
         torch.set_num_threads(spec.threads)
         self.spec = spec
-        pm = make_plugin_manager()
-        task = resolve_task(spec.task, pm)
-        file, installed = resolve_policy_file(spec.policy)
-        cand, _module, info = find_policy(file, spec.policy_name if file else installed, pm)
-        self.feed = PrivilegedFeed()
-        plugin_path = Path(info.path) if info is not None and info.path else None
-        self.ctx = PolicyContext(task, spec.backend, dict(spec.options), self.feed, plugin_path,
-                                 spec.seed)
-        self.cand = cand
-        self.local, self.local_info, self._local_cfg = None, {}, None
-        if spec.local is not None:
-            self.local, self._local_cfg = load_local(spec.local, threads=spec.threads)
-            self.local_info = local_summary(spec.local, self._local_cfg)
-        self._build_policy(spec.seed)
-        cameras = policy_cameras(self.policy, cand.source, cand.label)
-        size = policy_image_size(_SizeReq(spec.image_size), self.policy, cand.source, cand.label)
-        if self.local is not None and cameras is not None and self.local.camera not in cameras:
-            cameras = (*cameras, self.local.camera)
-        self.config = RolloutConfig(
-            task=task, backend=spec.backend, trials=spec.trials, seed=spec.seed,
-            latency_s=spec.latency_s, image_size=size, cameras=cameras,
-            max_duration_s=spec.max_seconds, method=spec.method,
-            local_latency_s=spec.local_latency_s, variant=spec.variant, trace=True,
-            contact_gate_n=spec.contact_gate_n, router=spec.router,
-            controller_limits=spec.controller_limits)
-        self.env = make_env(task, spec.backend, size, cameras, pm, spec.variant)
-        if spec.video:
-            self.env.cameras = (*self.env.cameras, _video_camera())
-        if spec.disturbance:
-            from sims.env import Disturbance
+        self.run_ = build_run(spec)
+        try:
+            self.validation = self.run_.validate()
+        except BaseException:
+            self.run_.close()
+            raise
+        r = self.run_
+        self.cand, self.env, self.config = r.candidate, r.env, r.config
+        self.feed, self.local, self.local_info = r.feed, r.local, r.local_info
+        self.label = r.label
+        self.phi_source = phi_source(r.policy, self.label)
+        self.seed_sources = seed_sources(r.policy, self.label, spec.local, r.local_config)
 
-            self.env.set_disturbance(Disturbance(**spec.disturbance))
-        self.env.reset(seed=spec.seed)
-        robot = SimRobot(self.env)
-        self.feed.robot = robot
-        c = self.config.scheduler
-        obs0 = first_observation(robot)
-        self.validation = validate_policy(self.policy, obs0, cand.source, 1.0, c.workspace,
-                                          c.dt_exec)
-        if self.local is not None:
-            self.validation["local"] = validate_local(self.local, self.policy, obs0, spec.local,
-                                                      self._local_cfg, c, cand.name)
-        self.feed.robot = None
-        self.label = policy_label(spec.policy, spec.policy_name)
-        self.phi_source = phi_source(self.policy, self.label)
-        self.seed_sources = seed_sources(self.policy, self.label, spec.local, self._local_cfg)
+    @property
+    def policy(self) -> Any:
+        return self.run_.policy
 
     def run(self, seed: int) -> dict:
         """One trial with layout seed ``seed``. The policy is rebuilt with ``seed`` in its
@@ -282,7 +158,7 @@ class _Worker:
 
         from fp_adapter.rollout import run_trial
 
-        self._build_policy(seed)
+        self.run_.rebuild_policy(seed)
         torch.manual_seed(seed)
         np.random.seed(seed % 2**32)
         frames: list[np.ndarray] | None = [] if self.spec.video else None
@@ -292,29 +168,8 @@ class _Worker:
             res["video_frames"] = np.stack(frames) if frames else np.zeros((0, 1, 1, 3), np.uint8)
         return res
 
-    def _build_policy(self, seed: int) -> None:
-        """(Re)build the global policy with ``seed`` in its context, paired with the local
-        policy's phi source."""
-        from fp_adapter.wrap import pair_phi
-
-        self.policy = self.cand.build(dataclasses.replace(self.ctx, seed=seed))
-        if self._local_cfg is not None:
-            pair_phi(self.policy, self._local_cfg)
-
     def close(self) -> None:
-        self.env.close()
-
-
-@dataclass(frozen=True)
-class _SizeReq:
-    image_size: int | None
-
-
-def _video_camera():
-    from sims.env import default_cameras
-
-    cam = default_cameras(*VIDEO_SIZE)[0]
-    return dataclasses.replace(cam, name=VIDEO_CAMERA)
+        self.run_.close()
 
 
 class _VideoTap:
@@ -341,7 +196,7 @@ class _VideoTap:
 _STATE: dict[str, Any] = {}
 
 
-def _init_worker(spec: EvalSpec) -> None:
+def _init_worker(spec: RunSpec) -> None:
     # An initializer that raises only breaks the pool ("terminated abruptly"): keep the error and
     # raise it from the first job instead, so the user sees what is wrong.
     try:
@@ -375,7 +230,7 @@ def _worker_info(_: int) -> dict:
 
 
 # -- executors ----------------------------------------------------------------------------------
-def _run_local(spec: EvalSpec, seeds: list[int], on_trial: Callable[[dict], None]) -> tuple[
+def _run_local(spec: RunSpec, seeds: list[int], on_trial: Callable[[dict], None]) -> tuple[
         dict, list[dict]]:
     if spec.workers == 1:
         w = _Worker(spec)
@@ -401,7 +256,7 @@ def _run_local(spec: EvalSpec, seeds: list[int], on_trial: Callable[[dict], None
     return info, [results[s] for s in seeds]
 
 
-def _run_ray(spec: EvalSpec, seeds: list[int], on_trial: Callable[[dict], None]) -> tuple[
+def _run_ray(spec: RunSpec, seeds: list[int], on_trial: Callable[[dict], None]) -> tuple[
         dict, list[dict]]:
     import ray
 
@@ -435,7 +290,7 @@ def _run_ray(spec: EvalSpec, seeds: list[int], on_trial: Callable[[dict], None])
 class _RayWorker:
     """A :class:`_Worker` as a Ray actor."""
 
-    def __init__(self, spec: EvalSpec) -> None:
+    def __init__(self, spec: RunSpec) -> None:
         self.w = _Worker(spec)
 
     def info(self) -> dict:
@@ -446,7 +301,7 @@ class _RayWorker:
 
 
 # -- the evaluation ---------------------------------------------------------------------------
-def run_eval(spec: EvalSpec, on_trial: Callable[[dict], None] | None = None) -> dict:
+def run_eval(spec: RunSpec, on_trial: Callable[[dict], None] | None = None) -> dict:
     """Run the trials of ``spec`` and return the result object (module docstring) with the
     per-trial ``trace`` arrays (and ``video_frames``) still inside ``per_trial``;
     :func:`write_results` writes and strips them."""
@@ -455,11 +310,7 @@ def run_eval(spec: EvalSpec, on_trial: Callable[[dict], None] | None = None) -> 
     seeds = [spec.seed + k for k in range(spec.trials)]
     run = _run_local if spec.executor == "local" else _run_ray
     info, trials = run(spec, seeds, on_trial or (lambda r: None))
-    cfg = RolloutConfig(task=resolve_task(spec.task), backend=spec.backend, trials=spec.trials,
-                        seed=spec.seed, latency_s=spec.latency_s, method=spec.method,
-                        local_latency_s=spec.local_latency_s, variant=spec.variant,
-                        contact_gate_n=spec.contact_gate_n, router=spec.router,
-                        controller_limits=spec.controller_limits)
+    cfg = spec.rollout_config(resolve_task(spec.task))
     names = tuple(info["stage_names"])
     res = summarize(trials, cfg, info["policy"], info["privileged"], names)
     res["stage_names"] = list(names)
@@ -507,6 +358,17 @@ def _add_band(res: dict, demos: str) -> None:
                 fr.append(tr["in_band_fraction"])
     res["in_band_fraction"] = round(float(np.mean(fr)), 4) if fr else None
     res["_band"] = band
+
+
+def drop_arrays(res: dict) -> dict:
+    """``res`` (from :func:`run_eval`) without its in-memory arrays (the per-trial ``trace`` and
+    ``video_frames``, the demos' band), for a result that is printed but not written; returns
+    ``res``."""
+    res.pop("_band", None)
+    for tr in res["per_trial"]:
+        tr.pop("trace", None)
+        tr.pop("video_frames", None)
+    return res
 
 
 def write_results(res: dict, out_dir: str | os.PathLike, command: str | None = None,
@@ -563,7 +425,9 @@ def write_results(res: dict, out_dir: str | os.PathLike, command: str | None = N
         res["force_plot"] = str(p.relative_to(out))
         written["plot"] = str(p)
     p = out / f"{name}.json"
-    _write_json_atomic(p, res)
+    # Written through the typed result: a result that breaks its schema is never written.
+    plain = json.loads(json.dumps(res, default=_json_default))
+    _write_json_atomic(p, EvalResult.from_json(plain, str(p)).to_json())
     written["result"] = str(p)
     if name != base:
         written["renamed_from"] = str(out / f"{base}.json")

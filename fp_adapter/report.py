@@ -1,12 +1,12 @@
 """Evaluation report: the paper's tables, rebuilt from the JSON results of ``fp-adapter eval``.
 
-Input: one JSON object per run in ``RESULTS_DIR/<name>.json`` (keys: :data:`REQUIRED_KEYS`,
-:data:`TRIAL_KEYS`, validated by :func:`validate_result`). Runs that agree on task, backend,
-method, policy, privileged, local-policy labels, local-policy training backend, object variant
-and disturbance are pooled (:func:`group_results`): their ``per_trial`` lists are concatenated
-and every figure (stage means, confidence intervals, success counts, pushed distance, forces) is
-recomputed from the pooled trials, never averaged from the runs' summaries. Different local
-checkpoints trained with the same label method therefore pool (they are listed per run).
+Input: one JSON object per run in ``RESULTS_DIR/<name>.json`` (the keys of
+:class:`fp_adapter.results.EvalResult`, checked by it: :func:`validate_result`). Runs that agree on
+task, backend, method, policy, privileged, local-policy labels, local-policy training backend,
+object variant and disturbance are pooled (:func:`group_results`): their ``per_trial`` lists are
+concatenated and every figure (stage means, confidence intervals, success counts, pushed distance,
+forces) is recomputed from the pooled trials, never averaged from the runs' summaries. Different
+local checkpoints trained with the same label method therefore pool (they are listed per run).
 
 Scores are fractions in [0, 1]: accumulated stage-wise success per trial, 0.5 for a half-credit
 partial ("flip", "plug in"), as in the paper. Tables print them in %.
@@ -40,10 +40,10 @@ from typing import Any
 import numpy as np
 from scipy import stats
 
+from fp_adapter.results import FLIP, METHODS, EvalResult
+
 __all__ = [
     "METHODS",
-    "REQUIRED_KEYS",
-    "TRIAL_KEYS",
     "ci95",
     "ci95_halfwidth",
     "validate_result",
@@ -58,34 +58,15 @@ __all__ = [
     "write_report",
 ]
 
-METHODS = ("global", "global+scheduler", "force-policy")
 METHOD_TITLES = {"global": "Global (sequential)", "global+scheduler": "Global + scheduler",
                  "force-policy": "Force Policy"}
 TASK_ORDER = ("push-and-flip", "plug", "scrape-easy", "scrape-hard")
 TASK_TITLES = {"push-and-flip": "Push and Flip", "plug": "Plug in EV Charger",
                "scrape-easy": "Scrape (Easy)", "scrape-hard": "Scrape (Hard)"}
-FLIP = "push-and-flip"
 DEFAULT_VARIANT = "default"
 # Label methods other than the paper's adaptive IF recovery are named in the row ("wrench labels").
 REFERENCE_LABELS = (None, "adaptive")
 _STORED_TOL = 6e-4  # summaries are rounded to 4 decimals; larger gaps are reported in the notes
-
-_NUM = "number"
-_OPT = "optional"
-# Top-level keys of a result and their kinds ("number": finite int/float, not bool).
-REQUIRED_KEYS: dict[str, Any] = {
-    "task": str, "backend": str, "method": str, "policy": str, "privileged": bool,
-    "local": (str, None), "local_labels": (str, None), "local_train_backend": (str, None),
-    "variant": str, "disturbance": (dict, None), "trials": int, "seed": int,
-    "stage_names": list, "stages": dict, "final": _NUM, "ci95": dict, "success_rate": _NUM,
-    "max_contact_force_n": _NUM, "faults": int, "command": str, "wall_s": _NUM,
-    "per_trial": list,
-}
-FLIP_KEYS = ("pushed_distance_cm", "pushed_distance_cm_std", "pushed_distance_cm_max")
-TRIAL_KEYS: dict[str, Any] = {"seed": int, "stages": dict, "success": bool,
-                              "max_contact_force_n": _NUM}
-DISTURBANCE_KEYS = ("force", "duration_s", "link", "trigger", "delay_s")
-
 
 # ---------------------------------------------------------------------------------------------
 # Confidence interval
@@ -129,106 +110,13 @@ def ci95(scores: Sequence[float]) -> tuple[float, float]:
 # ---------------------------------------------------------------------------------------------
 # Loading and validation
 # ---------------------------------------------------------------------------------------------
-def _is_num(v: Any) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-
-
-def _kind_ok(v: Any, kind: Any) -> bool:
-    """``v`` matches ``kind``: a type, ``"number"``, or a tuple of those with ``None`` allowed."""
-    if isinstance(kind, tuple):
-        return any(v is None if k is None else _kind_ok(v, k) for k in kind)
-    if kind == _NUM:
-        return _is_num(v)
-    if kind is int:
-        return isinstance(v, int) and not isinstance(v, bool)
-    return isinstance(v, kind)
-
-
-def _kind_name(kind: Any) -> str:
-    if isinstance(kind, tuple):
-        return " or ".join("null" if k is None else _kind_name(k) for k in kind)
-    return kind if isinstance(kind, str) else kind.__name__
-
-
-def _check_keys(d: Mapping[str, Any], spec: Mapping[str, Any], where: str, prefix: str) -> None:
-    for key, kind in spec.items():
-        if key not in d:
-            raise ValueError(f"{where}: {prefix}{key}: missing")
-        if not _kind_ok(d[key], kind):
-            raise ValueError(f"{where}: {prefix}{key}: must be {_kind_name(kind)}, got "
-                             f"{json.dumps(d[key])[:60]}")
-
-
-def _check_score_map(m: Mapping[str, Any], names: Sequence[str], where: str, fld: str) -> None:
-    """``m`` holds exactly the stage names, each a score in [0, 1]."""
-    if sorted(m) != sorted(names):
-        raise ValueError(f"{where}: {fld}: stages {sorted(m)} differ from stage_names "
-                         f"{list(names)}")
-    for k, v in m.items():
-        if not (_is_num(v) and 0.0 <= v <= 1.0):
-            raise ValueError(f"{where}: {fld}.{k}: must be a score in [0, 1], got {v!r}")
-
-
-def _check_optional_num(d: Mapping[str, Any], key: str, where: str, fld: str) -> None:
-    if d.get(key) is not None and not _is_num(d[key]):
-        raise ValueError(f"{where}: {fld}: must be a number or null, got {d[key]!r}")
-
-
-def _check_disturbance(dist: Mapping[str, Any], where: str) -> None:
-    for key in DISTURBANCE_KEYS:
-        if key not in dist:
-            raise ValueError(f"{where}: disturbance.{key}: missing")
-    f = dist["force"]
-    if not (isinstance(f, list) and len(f) == 3 and all(_is_num(v) for v in f)):
-        raise ValueError(f"{where}: disturbance.force: must be [fx, fy, fz] in N, got {f!r}")
-    for key in ("duration_s", "delay_s"):
-        if not _is_num(dist[key]):
-            raise ValueError(f"{where}: disturbance.{key}: must be a number (s)")
-
-
-def _check_trial(tr: Any, i: int, r: Mapping[str, Any], where: str) -> None:
-    p = f"per_trial[{i}]."
-    if not isinstance(tr, dict):
-        raise ValueError(f"{where}: per_trial[{i}]: must be an object")
-    _check_keys(tr, TRIAL_KEYS, where, p)
-    _check_score_map(tr["stages"], r["stage_names"], where, f"{p}stages")
-    if r["task"] == FLIP:
-        _check_keys(tr, {"pushed_distance_cm": _NUM}, where, p)
-    _check_optional_num(tr, "in_band_fraction", where, f"{p}in_band_fraction")
-    if not _kind_ok(tr.get("controller_fault"), (str, None)):
-        raise ValueError(f"{where}: {p}controller_fault: must be a string or null")
-
-
 def validate_result(r: Any, where: str = "result") -> None:
-    """Raise ``ValueError("<where>: <field>: <reason>")`` unless ``r`` is a well-formed result."""
-    if not isinstance(r, dict):
-        raise ValueError(f"{where}: <file>: must hold a JSON object")
-    _check_keys(r, REQUIRED_KEYS, where, "")
-    if r["method"] not in METHODS:
-        raise ValueError(f"{where}: method: {r['method']!r} is not one of {list(METHODS)}")
-    names = r["stage_names"]
-    if not names or not all(isinstance(n, str) for n in names) or len(set(names)) != len(names):
-        raise ValueError(f"{where}: stage_names: must be a non-empty list of distinct strings")
-    _check_score_map(r["stages"], names, where, "stages")
-    if sorted(r["ci95"]) != sorted(names):
-        raise ValueError(f"{where}: ci95: stages {sorted(r['ci95'])} differ from stage_names")
-    for k, v in r["ci95"].items():
-        if not (isinstance(v, list) and len(v) == 2 and all(_is_num(x) for x in v)):
-            raise ValueError(f"{where}: ci95.{k}: must be [lo, hi]")
-    if r["trials"] < 1 or len(r["per_trial"]) != r["trials"]:
-        raise ValueError(f"{where}: per_trial: {len(r['per_trial'])} entries but trials = "
-                         f"{r['trials']}")
-    if r["task"] == FLIP:
-        _check_keys(r, dict.fromkeys(FLIP_KEYS, _NUM), where, "")
-    if r["disturbance"] is not None:
-        _check_disturbance(r["disturbance"], where)
-    _check_optional_num(r, "in_band_fraction", where, "in_band_fraction")
-    band = r.get("force_band_n")
-    if band is not None and not (isinstance(band, list) and len(band) == 2
-                                 and all(_is_num(v) for v in band)):
-        raise ValueError(f"{where}: force_band_n: must be [lo, hi] in N or null")
-    for i, tr in enumerate(r["per_trial"]):
-        _check_trial(tr, i, r, where)
+    """Raise ``ValueError("<where>: <field>: <reason>")`` unless ``r`` is a well-formed result
+    (:meth:`fp_adapter.results.EvalResult.from_json`, the one schema of a result) written by
+    ``fp-adapter eval`` (its ``command``, which every table lists, is required here)."""
+    res = EvalResult.from_json(r, where)
+    if res.command is None:
+        raise ValueError(f"{where}: command: missing")
 
 
 def load_results(directory: str | os.PathLike) -> list[dict]:

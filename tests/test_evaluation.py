@@ -135,14 +135,29 @@ def test_router_and_gate_are_recorded_and_named(tiny_ckpt, tmp_path, capsys):
 
 
 def test_wrap_runs_the_local_policy(tiny_ckpt, capsys):
+    """wrap is a one-worker eval with eval's options: here the contact gate and a push."""
     code = main(["wrap", "plugins/scripted_global.py", "--task", "flip", "--local",
                  str(tiny_ckpt), "--max-seconds", "0.6", "--latency", "0.05", "--local-latency",
-                 "0.005", "--json"])
+                 "0.005", "--contact-gate", "2", "--push", "0,5,0", "--push-trigger", "time",
+                 "--push-delay", "0.1", "--json"])
     out = capsys.readouterr()
     assert code == 0, out.err
     res = json.loads(out.out)
     assert res["method"] == "force-policy" and res["local"] == str(tiny_ckpt)
     assert res["per_trial"][0]["local"]["calls"] >= 25  # 50 Hz over 0.6 s
+    assert (res["router"], res["contact_gate_n"]) == ("contact-gated", 2.0)
+    assert res["disturbance"]["force"] == [0.0, 5.0, 0.0]
+    assert res["per_trial"][0]["disturbance_window"] == [0.1, 0.6]
+    assert "trace" not in res["per_trial"][0], "arrays are dropped when nothing is written"
+
+
+def test_wrap_video_needs_out_and_eval_takes_the_deadline(tmp_path, capsys):
+    assert main(["wrap", "plugins/scripted_global.py", "--video"]) == 2
+    assert "--video needs --out DIR" in capsys.readouterr().err
+    code, err = _eval(["--task", "flip", "--policy", "tests/bad_plugins/too_slow.py",
+                       "--trials", "1", "--deadline", "0.3", "--out", str(tmp_path), "--json"],
+                      capsys)
+    assert code == 2 and "validation deadline of 0.30 s" in err, err
 
 
 def test_global_method_runs_sequentially_and_video_is_written(tmp_path, capsys):
@@ -216,10 +231,18 @@ def test_results_are_named_from_the_file_stem_and_never_overwritten(tmp_path):
     assert policy_label("vision-global") == "vision-global"
 
     def res(label: str, phi: str) -> dict:
+        trial = {"seed": 20000, "stages": {"push": 0.0, "flip": 0.0}, "success": False,
+                 "max_contact_force_n": 1.0, "pushed_distance_cm": 0.0}
         return {"task": "push-and-flip", "backend": "pybullet", "method": "force-policy",
                 "variant": "default", "policy": "policy", "policy_label": label,
                 "phi_source": phi, "local_phi": "vision-global", "local_labels": "adaptive",
-                "per_trial": [{"seed": 20000, "success": False}]}
+                "privileged": False, "trials": 1, "seed": 20000, "stages": trial["stages"],
+                "final": 0.0, "success_rate": 0.0, "max_contact_force_n": 1.0, "faults": 0,
+                "wall_s": 1.0, "stage_names": ["push", "flip"],
+                "ci95": {"push": [0.0, 1.0], "flip": [0.0, 1.0]}, "local": "ck",
+                "local_train_backend": None, "disturbance": None, "pushed_distance_cm": 0.0,
+                "pushed_distance_cm_std": 0.0, "pushed_distance_cm_max": 0.0,
+                "per_trial": [trial]}
 
     a = write_results(res("pusher_v1", "derived"), tmp_path, command="x", plot=False)
     b = write_results(res("pusher_v2", "pusher_v2"), tmp_path, command="x", plot=False)

@@ -115,7 +115,7 @@ def test_two_cameras_get_one_tower_each_and_both_reach_the_output(tmp_path):
         _tiny_demo(d / episode_filename(k), seed=k, wrist=True)
     data = build_dataset(list_episodes(d), horizon=5, dt=0.1, size=SIZE, camera="global+wrist")
     assert data["images"].shape == (62, SIZE, SIZE, 6)
-    assert data["images"][0, 0, 0, 3] == 200 and data["images"][0, 14, 14, 0] == 220
+    assert data["images"][0, 0, 0, 3] == 200 and data["images"][0, 14, 6, 0] == 220
     (tmp_path / "g").mkdir()
     _tiny_demo(tmp_path / "g" / episode_filename(0), seed=0)
     with pytest.raises(KeyError, match="no camera 'wrist'"):

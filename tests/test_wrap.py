@@ -16,6 +16,7 @@ import pytest
 
 from fp_adapter import plugin_manager as pmod
 from fp_adapter.cli import main
+from fp_adapter.results import json_keys
 
 ROOT = Path(__file__).resolve().parents[1]
 BAD = ROOT / "tests" / "bad_plugins"
@@ -139,15 +140,6 @@ def test_two_candidates_run_when_one_is_chosen(capsys):
     assert res["policy"] == "down" and res["validation"]["waypoints"] == 5
 
 
-EVAL_KEYS = {"task", "backend", "method", "policy", "privileged", "trials", "seed", "stages",
-             "final", "success_rate", "pushed_distance_cm", "max_tilt_deg", "max_contact_force_n",
-             "faults", "scheduler_faults", "inference_s_mean", "latency", "sim_s", "wall_s",
-             "per_trial", "note", "plugin", "validation", "variant", "global_inference_failures",
-             "local_inference_errors", "policy_stops", "phi_source", "seed_warning",
-             "free_space_engagements", "engaged_without_contact_s", "controller_limits",
-             "router", "contact_gate_n"}
-
-
 def _scripted_flip(trials: int, *extra: str) -> dict:
     import io
     from contextlib import redirect_stdout
@@ -166,7 +158,11 @@ def test_scripted_stand_in_end_to_end_on_flip_pushes():
     clients = _pybullet_clients()
     res = _scripted_flip(2)
     assert _pybullet_clients() == clients
-    assert set(res) == EVAL_KEYS
+    assert set(res) == json_keys(res), "the keys of the typed result, no more, no fewer"
+    for key in ("pushed_distance_cm", "max_tilt_deg", "stage_names", "ci95", "validation",
+                "phi_source", "seed_warning", "free_space_engagements", "controller_limits",
+                "router", "contact_gate_n", "policy_stops", "workers"):
+        assert key in res, key
     assert res["task"] == "push-and-flip" and res["method"] == "global+scheduler"
     assert res["privileged"] is True and res["policy"] == "scripted-privileged"
     assert res["trials"] == 2 and [t["seed"] for t in res["per_trial"]] == [20000, 20001]
