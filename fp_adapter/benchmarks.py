@@ -381,3 +381,89 @@ def bench_local_policy_load(ckpt: str | None = None, steps: int = 1500,
                                          key=lambda n: out["loaded"][n]["step_ms_p95"]))
     out["default_threads"] = LOCAL_THREADS
     return out
+
+
+class SlowHoldPolicy:
+    """A global policy that holds the observed TCP pose for 1 s and takes ``seconds`` (s) per
+    inference: ``work="sleep"`` waits (releases the GIL, like inference in native code that
+    drops it), ``"spin"`` computes in pure Python (holds the GIL, like Python-heavy
+    pre-processing), ``"none"`` returns at once."""
+
+    def __init__(self, seconds: float = 0.08, work: str = "spin") -> None:
+        if work not in ("sleep", "spin", "none"):
+            raise ValueError(f"work must be 'sleep', 'spin' or 'none', got {work!r}")
+        self.seconds, self.work = float(seconds), work
+
+    def reset(self) -> None:
+        pass
+
+    def __call__(self, obs):
+        from fp_adapter.action_chunk import ActionChunk
+
+        if self.work == "sleep":
+            time.sleep(self.seconds)
+        elif self.work == "spin":
+            end, x = time.perf_counter() + self.seconds, 0
+            while time.perf_counter() < end:
+                x += 1
+        t = obs.t + np.linspace(0.1, 1.0, 10)
+        return ActionChunk(t=t, poses=np.repeat(obs.tcp_pose[None], 10, axis=0), t_obs=obs.t)
+
+
+#: The cases of :func:`bench_robot_loop`: (where the policy runs, how it spends its time).
+ROBOT_LOOP_CASES = (("thread", "none"), ("thread", "sleep"), ("thread", "spin"),
+                    ("process", "spin"))
+
+
+def bench_robot_loop(seconds: float = 3.0, inference_s: float = 0.08,
+                     cases: tuple[tuple[str, str], ...] = ROBOT_LOOP_CASES,
+                     task: str = "push-and-flip") -> dict:
+    """The 1 kHz control loop's jitter against a robot in another process: a realtime
+    ``sims.robot_server`` (1 kHz on its wall clock, no rendering) driven over the loopback socket
+    by :func:`fp_adapter.rollout.run_trial` with the threaded runner, the global policy being
+    :class:`SlowHoldPolicy` (``inference_s`` s per call) in a thread of the loop's process or in
+    its own process (:class:`fp_adapter.process_policy.ProcessPolicy`). Per case, ``seconds`` s of
+    robot time after an untimed 0.3 s warm-up: the tick period's p50 / p99 / max (ms),
+    ``missed_ticks`` (server ticks that ran without a new command) and their share, the global
+    calls, and the load average (the loop and the server need a core each: on a loaded machine
+    the figures measure the load)."""
+    import dataclasses
+    import functools
+    import os
+
+    from fp_adapter.process_policy import ProcessPolicy
+    from fp_adapter.rollout import RolloutConfig, run_trial
+    from fp_adapter.socket_robot import SocketRobot, spawn_sim_server
+
+    cfg = RolloutConfig(task=task, method="global+scheduler", runner="threaded",
+                        max_duration_s=float(seconds), image_size=16, cameras=(), trace=False)
+    out: dict = {"seconds": float(seconds), "inference_s": float(inference_s), "task": task,
+                 "cores": os.cpu_count(), "cases": {}}
+    with spawn_sim_server(task, "realtime", 16, (), render=False) as srv:
+        warm = SocketRobot(port=srv.port)  # untimed: compiles the scheduler's kernels
+        try:
+            run_trial(SlowHoldPolicy(0.0, "none"), warm, 0,
+                      dataclasses.replace(cfg, max_duration_s=0.3))
+        finally:
+            warm.close()
+        for where, work in cases:
+            factory = functools.partial(SlowHoldPolicy, inference_s, work)
+            policy = ProcessPolicy(factory) if where == "process" else factory()
+            robot = SocketRobot(port=srv.port)
+            try:
+                res = run_trial(policy, robot, 0, cfg)
+            finally:
+                robot.close()
+                if where == "process":
+                    policy.close()
+            loop = res["control_loop"]
+            ticks = max(int(round(res["sim_s"] / robot.dt)), 1)
+            out["cases"][f"{where}/{work}"] = {
+                **loop["period_ms"], "cpu_ms_p50": loop["cpu_ms"]["p50"],
+                "cpu_ms_p99": loop["cpu_ms"]["p99"], "loop_ticks": loop["ticks"],
+                "server_ticks": ticks,
+                "missed_ticks": loop["missed_ticks"],
+                "missed_share": round(loop["missed_ticks"] / ticks, 4),
+                "global_calls": res["inference_calls"],
+                "load_avg_1min": round(os.getloadavg()[0], 2)}
+    return out

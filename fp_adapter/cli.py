@@ -986,6 +986,25 @@ def bench_local_policy_cmd(ckpt: str | None, steps: int, threads: int, loaded: b
     _emit(res, as_json)
 
 
+@bench.command("robot-loop")
+@click.option("--seconds", type=click.FloatRange(0.2, 600.0), default=3.0, show_default=True,
+              help="Robot time per case (s).")
+@click.option("--inference", "inference_s", type=click.FloatRange(0.0, 5.0), default=0.08,
+              show_default=True, help="Wall time (s) of each global inference.")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+def bench_robot_loop_cmd(seconds: float, inference_s: float, as_json: bool) -> None:
+    """Jitter of the 1 kHz control loop against a robot in another process.
+
+    A realtime sims.robot_server ticks at 1 kHz on its wall clock; run_trial drives it over the
+    loopback socket with the threaded runner and a slow global policy (INFERENCE s per call)
+    that sleeps or computes in Python, in a thread or in its own process. Per case: the loop's
+    tick period p50 / p99 / max (ms) and the server ticks that ran without a new command.
+    """
+    from fp_adapter.benchmarks import bench_robot_loop
+
+    _emit(bench_robot_loop(seconds=seconds, inference_s=inference_s), as_json)
+
+
 @cli.command("eval")
 @click.option("--policy", required=True,
               help="Global policy: a plug-in FILE.py, an installed policy's name, or a reference "

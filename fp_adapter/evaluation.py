@@ -140,7 +140,7 @@ class _Worker:
             self.run_.close()
             raise
         r = self.run_
-        self.cand, self.env, self.config = r.candidate, r.env, r.config
+        self.cand, self.env, self.robot, self.config = r.candidate, r.env, r.robot, r.config
         self.feed, self.local, self.local_info = r.feed, r.local, r.local_info
         self.label = r.label
         self.phi_source = phi_source(r.policy, self.label)
@@ -162,7 +162,7 @@ class _Worker:
         torch.manual_seed(seed)
         np.random.seed(seed % 2**32)
         frames: list[np.ndarray] | None = [] if self.spec.video else None
-        res = run_trial(self.policy, self.env, seed, self.config, self.feed, self.local,
+        res = run_trial(self.policy, self.robot, seed, self.config, self.feed, self.local,
                         on_step=None if frames is None else _VideoTap(frames))
         if frames is not None:
             res["video_frames"] = np.stack(frames) if frames else np.zeros((0, 1, 1, 3), np.uint8)
@@ -180,7 +180,8 @@ class _VideoTap:
         self.frames = frames
         self._t = -math.inf
 
-    def __call__(self, env: Any, reading: Any, out: Any) -> None:
+    def __call__(self, robot: Any, reading: Any, out: Any) -> None:
+        env = robot.env  # a SimRobot: the video camera is the simulator's
         fr = env.latest_image(VIDEO_CAMERA)
         if fr is None or fr.t <= self._t:
             return

@@ -73,7 +73,9 @@ def fp_register_robots(register):
     axes, Cartesian impedance N/m and N*m/rad, max contact wrench, force-axis speed cap m/s and
     rad/s), mirroring the Flexiv RDK motion-force mode, and whose ``read()`` returns the TCP pose,
     twist (m/s, rad/s, world axes) and the F/T wrench (robot on environment, about the TCP, world
-    axes, gravity-compensated) with its time stamp (s). The built-ins register ``sim``. All
+    axes, gravity-compensated) with its time stamp (s). ``fp_adapter.rollout.run_trial``
+    drives any registered robot. The built-ins register ``sim`` (a simulated task, with its
+    evaluator) and ``socket`` (a robot in another process over ``fp_adapter.robot_wire``). All
     implementations are called; returns ``None``.
     """
 

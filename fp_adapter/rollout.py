@@ -1,14 +1,22 @@
-"""Rollouts of a global policy in a simulated task: the 1 kHz loop of TaskEnv + Scheduler, with the
-policy's inference asynchronous on the simulated clock, and stage-wise results.
+"""Rollouts of a global policy on a robot: the 1 kHz loop of robot + Scheduler, with the policy's
+inference asynchronous on the robot's clock, and stage-wise results.
 
-Per 1 kHz tick (:func:`run_trial`): read the robot (:class:`~fp_adapter.robot_interface.SimRobot`),
-``Scheduler.tick`` -> one atomic ``MotionForceCommand``, deliver/launch inference
-(:class:`~fp_adapter.scheduler.SimulatedRunner`: a launched inference runs synchronously and its
-chunk is released ``latency`` s of simulated time later; the latency is the measured wall time of
-the call, or injected with ``RolloutConfig.latency_s``), send the command to the hybrid
-controller, advance the simulation one tick. Stage flags are evaluated at 50 Hz. A trial ends at
-the task's duration (or ``max_duration_s``), ``tail_s`` after success, or when the controller
-latches a fault.
+Per 1 kHz tick (:func:`run_trial`), through the
+:class:`~fp_adapter.robot_interface.RobotInterface` only: read the robot, ``Scheduler.tick`` ->
+one atomic ``MotionForceCommand``, deliver/launch inference, send the command, ``wait()`` for the
+next control period. Inference runs on one of two runners (``RolloutConfig.runner``):
+``"simulated"`` (:class:`~fp_adapter.scheduler.SimulatedRunner`: a launched inference runs
+synchronously and its chunk is released ``latency`` s of robot time later; the latency is the
+measured wall time of the call, or injected with ``RolloutConfig.latency_s``) or ``"threaded"``
+(:class:`~fp_adapter.scheduler.ThreadedRunner`: inference threads on the wall clock, for a robot
+that ticks in real time, such as the ``socket`` robot of :mod:`fp_adapter.socket_robot`; the
+result then has ``control_loop``, the loop's tick periods, :func:`loop_timing`). A simulator
+offers an evaluator side channel (``robot.evaluator``,
+:class:`~fp_adapter.robot_interface.TrialEvaluator`) that starts the seeded episode, gives the
+task's limits and duration and scores stages (at 50 Hz); a robot without one is not scored. A
+trial ends at the task's duration (or ``max_duration_s``), ``tail_s`` after success, or when the
+controller latches a fault. The simulated robot comes from the robot registry (``"sim"``,
+:func:`make_robot`): this module never imports a simulator.
 
 **Methods** (``RolloutConfig.method``, :data:`METHODS`):
 
@@ -46,7 +54,7 @@ the method: every stage 0 and ``success`` False, with ``stages_measured`` and th
 their ``source``: ``"task:<name>"`` or ``"override"``), ``router`` and ``contact_gate_n`` (method
 ``force-policy``; else None).
 
-**Controller limits.** Every trial commands its task's :class:`~sims.tasks.base.ContactLimits`
+**Controller limits.** Every trial commands its task's :class:`~fp_adapter.contact_limits.ContactLimits`
 (``Task.contact_limits``: Cartesian impedance, max contact wrench, force-axis speed cap), checked
 against the controller's ``ControllerLimits``; they replace those fields of
 ``SchedulerConfig.command`` and bound the local policy's reference wrench
@@ -65,11 +73,24 @@ from typing import Any
 
 import numpy as np
 
+from fp_adapter.contact_limits import ContactLimits
 from fp_adapter.free_space import engaged_without_contact_s, free_space_engagements
 from fp_adapter.hybrid_controller import CommandRejected, ControllerFault
-from fp_adapter.robot_interface import SimRobot
+from fp_adapter.robot_interface import (
+    RobotInterface,
+    SimRobot,
+    TrialEvaluator,
+    evaluator_of,
+    latched_fault,
+)
 from fp_adapter.router import DEFAULT_ROUTER, router_config
-from fp_adapter.scheduler import Observation, Scheduler, SchedulerConfig, SimulatedRunner
+from fp_adapter.scheduler import (
+    Observation,
+    Scheduler,
+    SchedulerConfig,
+    SimulatedRunner,
+    ThreadedRunner,
+)
 
 __all__ = [
     "METHOD",
@@ -81,7 +102,9 @@ __all__ = [
     "PrivilegedFeed",
     "resolve_task",
     "make_env",
+    "make_robot",
     "first_observation",
+    "loop_timing",
     "run_trial",
     "evaluate",
     "summarize",
@@ -99,7 +122,7 @@ METHOD_NOTES = {
 }
 _SCHED_FAULT_KEYS = ("inference_errors", "malformed", "nonfinite", "workspace", "infeasible",
                      "deadline_misses", "command_errors")
-_BUILTIN_BACKENDS = ("pybullet", "sapien")
+RUNNERS = ("simulated", "threaded")
 
 
 @dataclass(frozen=True)
@@ -114,7 +137,11 @@ class RolloutConfig:
     router by default: ``router`` with ``contact_gate_n``, :func:`fp_adapter.router.router_config`;
     its impedance, max contact wrench and speed cap are replaced by the task's limits in each
     trial). ``controller_limits``: explicit overrides of the task's limits, a dict of
-    :class:`~sims.tasks.base.ContactLimits` fields (None: the task's own).
+    :class:`~fp_adapter.contact_limits.ContactLimits` fields (None: the task's own).
+    ``runner``: ``"simulated"`` (:class:`~fp_adapter.scheduler.SimulatedRunner`: inference runs
+    synchronously and its result is released on the robot's clock, reproducible) or
+    ``"threaded"`` (:class:`~fp_adapter.scheduler.ThreadedRunner`: inference in threads on the
+    wall clock, for a robot whose ``wait()`` paces the loop in real time).
     """
 
     task: str = "push-and-flip"
@@ -135,10 +162,17 @@ class RolloutConfig:
     contact_gate_n: float | None = None
     router: str = DEFAULT_ROUTER
     controller_limits: dict | None = None
+    runner: str = "simulated"
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
             raise ValueError(f"unknown method {self.method!r}; methods are {', '.join(METHODS)}")
+        if self.runner not in RUNNERS:
+            raise ValueError(f"unknown runner {self.runner!r}; runners are {', '.join(RUNNERS)}")
+        if self.runner == "threaded" and (self.latency_s is not None
+                                          or self.local_latency_s is not None):
+            raise ValueError("runner 'threaded' runs inference on the wall clock: latency_s and "
+                             "local_latency_s (injected on the simulated clock) must be None")
         if self.scheduler is None:
             object.__setattr__(self, "scheduler",
                                scheduler_config(self.method, self.contact_gate_n, self.router))
@@ -173,9 +207,7 @@ def scheduler_config(method: str, contact_gate_n: float | None = None,
 
 def check_limit_overrides(overrides: dict) -> None:
     """Raise ``ValueError`` for an override dict whose keys are not
-    :class:`~sims.tasks.base.ContactLimits` fields or whose values it rejects."""
-    from sims.tasks.base import ContactLimits
-
+    :class:`~fp_adapter.contact_limits.ContactLimits` fields or whose values it rejects."""
     names = {f.name for f in dataclasses.fields(ContactLimits)}
     unknown = sorted(set(overrides) - names)
     if unknown:
@@ -185,23 +217,39 @@ def check_limit_overrides(overrides: dict) -> None:
 
 
 def resolve_contact_limits(task: Any, overrides: dict | None, controller_limits: Any):
-    """The :class:`~sims.tasks.base.ContactLimits` a trial of ``task`` commands and their source:
-    ``(task.contact_limits, "task:<name>")``, or with ``overrides`` (a dict of its fields)
-    applied, ``(..., "override")``. Raises ``ValueError`` unless they are within
-    ``controller_limits`` (the controller's ``ControllerLimits``)."""
-    from sims.tasks.base import ContactLimits
+    """The :class:`~fp_adapter.contact_limits.ContactLimits` a trial of ``task`` (anything with
+    ``name`` and ``contact_limits``) commands and their source: ``(task.contact_limits,
+    "task:<name>")``, or with ``overrides`` (a dict of its fields) applied, ``(..., "override")``.
+    Raises ``ValueError`` unless they are within ``controller_limits`` (the controller's
+    ``ControllerLimits``)."""
+    return _apply_limits(getattr(task, "contact_limits", None), getattr(task, "name", task),
+                         overrides, controller_limits)
 
-    base = getattr(task, "contact_limits", None)
+
+def _apply_limits(base: Any, task_name: str, overrides: dict | None, controller_limits: Any):
     if not isinstance(base, ContactLimits):
-        raise ValueError(f"task {getattr(task, 'name', task)!r}: contact_limits must be a "
-                         f"ContactLimits, got {type(base).__name__}")
+        raise ValueError(f"task {task_name!r}: contact_limits must be a ContactLimits, got "
+                         f"{type(base).__name__}")
     if overrides:
         check_limit_overrides(overrides)
         limits, source = dataclasses.replace(base, **overrides), "override"
     else:
-        limits, source = base, f"task:{task.name}"
+        limits, source = base, f"task:{task_name}"
     limits.check_within(controller_limits, f"controller limits ({source})")
     return limits, source
+
+
+def _trial_limits(ev: TrialEvaluator | None, overrides: dict | None):
+    """The contact limits of a trial and their source: the evaluator's task's (see
+    :func:`resolve_contact_limits`); without an evaluator the controller's defaults
+    (``ContactLimits()``, source ``"default"``) or ``overrides`` applied to them
+    (``"override"``), left for the robot's own controller to check."""
+    if ev is not None:
+        return _apply_limits(ev.contact_limits, ev.task_name, overrides, ev.controller_limits)
+    if overrides:
+        check_limit_overrides(overrides)
+        return ContactLimits(**overrides), "override"
+    return ContactLimits(), "default"
 
 
 class PrivilegedFeed:
@@ -209,7 +257,7 @@ class PrivilegedFeed:
     (what a privileged stand-in policy reads through ``PolicyContext.privileged_at``)."""
 
     def __init__(self) -> None:
-        self.robot: SimRobot | None = None
+        self.robot: TrialEvaluator | None = None  # the running trial's evaluator
 
     def __call__(self, t: float) -> dict:
         if self.robot is None:
@@ -218,42 +266,43 @@ class PrivilegedFeed:
 
 
 def resolve_task(name: str, pm=None) -> str:
-    """The registered task name for ``name`` (``flip`` -> ``push-and-flip``): the one resolver
-    of ``sims.tasks`` over the plug-in registry's tasks."""
+    """The registered task name for ``name`` (``flip`` -> ``push-and-flip``): the tasks'
+    one resolver (``sims.tasks.resolve_task_name``, reached through the built-in plug-in) over
+    the plug-in registry's tasks."""
+    from fp_adapter.builtin_plugins import resolve_task_name
     from fp_adapter.plugin_manager import registrations
-    from sims.tasks import resolve_task_name
 
     return resolve_task_name(name, registrations("tasks", pm))
+
+
+def make_robot(config: RolloutConfig, pm=None, robot: str = "sim", **options: Any) -> Any:
+    """The registered robot ``robot`` (hook ``fp_register_robots``) for the trials of
+    ``config``. The simulated robot ``"sim"`` gets the config's task, backend, cameras
+    (``image_size`` px, only ``cameras`` when given) and object variant, not yet started (its
+    evaluator starts each trial); any other robot gets ``options`` only."""
+    from fp_adapter.plugin_manager import make_from_registry
+
+    if robot == "sim":
+        options = {"task": config.task, "backend": config.backend,
+                   "image_size": config.image_size, "cameras": config.cameras,
+                   "variant": config.variant, "seed": None, "plugins": pm, **options}
+    return make_from_registry("robots", robot, pm, **options)
 
 
 def make_env(task: str, backend: str, image_size: int = 128,
              cameras: tuple[str, ...] | None = None, pm=None, variant: str = "default"):
     """A (not yet reset) ``TaskEnv`` for the registered ``task`` (object ``variant``) on the
     registered ``backend``, rendering ``default_cameras(image_size)`` (only those named in
-    ``cameras`` when given)."""
-    from fp_adapter.plugin_manager import make_from_registry, registrations
-    from sims.env import TaskEnv, default_cameras
+    ``cameras`` when given): the environment of the registered ``"sim"`` robot."""
+    from fp_adapter.plugin_manager import make_from_registry
 
-    cams = default_cameras(image_size, image_size)
-    if cameras is not None:
-        unknown = sorted(set(cameras) - {c.name for c in cams})
-        if unknown:
-            raise ValueError(f"unknown camera(s) {unknown}; cameras are "
-                             f"{[c.name for c in cams]}")
-        cams = tuple(c for c in cams if c.name in cameras)
-    task_obj = make_from_registry("tasks", resolve_task(task, pm), pm)
-    if variant != "default":
-        task_obj.set_variant(variant)
-    backends = registrations("backends", pm)
-    if backend not in backends:
-        raise ValueError(f"unknown backend {backend!r}; backends are {', '.join(sorted(backends))}")
-    reg = backends[backend]
-    if backend in _BUILTIN_BACKENDS and reg.plugin == "fp_adapter.builtin_plugins":
-        return TaskEnv(task_obj, backend, cameras=cams)
-    return TaskEnv(task_obj, backend, cameras=cams, backend_factory=reg.factory)
+    robot = make_from_registry("robots", "sim", pm, task=task, backend=backend,
+                               image_size=image_size, cameras=cameras, variant=variant, seed=None,
+                               plugins=pm)
+    return robot.env
 
 
-def first_observation(robot: SimRobot) -> Observation:
+def first_observation(robot: RobotInterface) -> Observation:
     """The scheduler-style observation of the robot's current state (with its sensor dict)."""
     r = robot.read()
     return Observation(r.t, r.tcp_pose, r.tcp_twist, r.wrench, None, robot.observation())
@@ -297,37 +346,58 @@ class _Trace:
                 "authority": np.array(a, dtype=np.int8)}
 
 
-def run_trial(policy: Any, env: Any, seed: int, config: RolloutConfig,
+def run_trial(policy: Any, robot: Any, seed: int, config: RolloutConfig,
               feed: PrivilegedFeed | None = None, local: Any = None,
               on_step: Callable[[Any, Any, Any], None] | None = None) -> dict:
     """One episode of ``policy`` (a scheduler ``GlobalPolicy``) with the optional ``local``
-    policy (a scheduler ``LocalPolicy``, method ``force-policy``) in ``env`` (reset here with
-    ``seed``); returns the trial's figures (see the module docstring). ``on_step(env, reading,
-    scheduled_command)`` is called at every 50 Hz execution step (video capture, probes)."""
+    policy (a scheduler ``LocalPolicy``, method ``force-policy``) on ``robot``, a
+    :class:`~fp_adapter.robot_interface.RobotInterface`; returns the trial's figures (see the
+    module docstring). ``on_step(robot, reading, scheduled_command)`` is called at every 50 Hz
+    execution step (video capture, probes).
+
+    The loop uses the robot's interface only. A robot with an evaluator side channel
+    (:func:`~fp_adapter.robot_interface.evaluator_of`; a simulator) starts the episode with layout
+    ``seed``, gives the task's limits and duration and scores the trial; a robot without one runs
+    from its current state for ``config.max_duration_s`` (required) with the controller's default
+    contact limits (or ``config.controller_limits``), and the trial is not scored (``stages``
+    empty, ``success`` None)."""
     if (local is None) != (config.method != "force-policy"):
         raise ValueError(f"method {config.method!r} "
                          + ("needs a local force policy" if local is None
                             else "runs the global policy alone: no local policy expected"))
+    ev = evaluator_of(robot)
+    if ev is None and config.max_duration_s is None:
+        raise ValueError("a robot without an evaluator (no task to end the trial) needs "
+                         "RolloutConfig.max_duration_s")
     wall0 = time.perf_counter()
-    env.reset(seed=seed)
-    robot = SimRobot(env)
+    if ev is not None:
+        ev.start(seed)
+    if not isinstance(robot, RobotInterface):
+        raise TypeError(f"run_trial needs a RobotInterface (read, send, observation, wait, close, "
+                        f"dt), got {type(robot).__name__}; for a sims TaskEnv pass "
+                        f"fp_adapter.robot_interface.SimRobot(env)")
     if feed is not None:
-        feed.robot = robot
+        feed.robot = ev
     timed = _Timed(policy)
     timed_local = None if local is None else _Timed(local)
-    limits, limits_source = resolve_contact_limits(env.task, config.controller_limits,
-                                                   env.ctl.s.limits)
+    limits, limits_source = _trial_limits(ev, config.controller_limits)
     c = dataclasses.replace(config.scheduler, max_wrench=limits.max_contact_wrench,
                             command={**config.scheduler.command, **limits.command_fields()})
     sched = Scheduler(timed, local_policy=timed_local, config=c,
                       obs_fn=lambda t: robot.observation())
-    lat, llat = config.latency_s, config.local_latency_s
-    runner = SimulatedRunner(sched, global_latency=None if lat is None else (lambda i: lat),
-                             local_latency=None if llat is None else (lambda i: llat))
-    runner.reset()
-    t_end = env.task.duration_s if config.max_duration_s is None else min(
-        env.task.duration_s, config.max_duration_s)
-    tracker = env.task.tracker
+    threaded = config.runner == "threaded"
+    if threaded:
+        runner = ThreadedRunner(sched)
+    else:
+        lat, llat = config.latency_s, config.local_latency_s
+        runner = SimulatedRunner(sched, global_latency=None if lat is None else (lambda i: lat),
+                                 local_latency=None if llat is None else (lambda i: llat))
+        runner.reset()
+    if ev is None:
+        t_end = config.max_duration_s
+    else:
+        t_end = ev.duration_s if config.max_duration_s is None else min(
+            ev.duration_s, config.max_duration_s)
     t_success: float | None = None
     rejections = 0
     messages: list[str] = []
@@ -339,10 +409,20 @@ def run_trial(policy: Any, env: Any, seed: int, config: RolloutConfig,
     steps_engaged: list[bool] = []
     steps_f: list[float] = []
     local_steps = steps = 0
+    max_force = 0.0  # N: the largest F/T force norm read after a tick
+    tick_wall: list[float] = []  # threaded: perf_counter (s) at the start of each tick
+    tick_cpu: list[float] = []  # threaded: the loop thread's CPU time (s) at the same instants
     k = 0
+    r = robot.read()
+    t0 = r.t
+    missed0 = getattr(robot, "missed_ticks", None)
     try:
+        if threaded:
+            runner.start()
         while True:
-            r = robot.read()
+            if threaded:
+                tick_wall.append(time.perf_counter())
+                tick_cpu.append(time.thread_time())
             out = sched.tick(r.t, r.tcp_pose, r.tcp_twist, r.wrench)
             if sched.stop_reason is not None:  # a policy kept failing: don't run blind
                 stop_reason = f"t={r.t:.3f}s {sched.stop_reason}"
@@ -356,43 +436,55 @@ def run_trial(policy: Any, env: Any, seed: int, config: RolloutConfig,
                 if trace is not None:
                     trace.add(r.t, r.tcp_pose, r.wrench, out.authority == "local")
                 if on_step is not None:
-                    on_step(env, r, out)
+                    on_step(robot, r, out)
             k += 1
-            runner.poll(r.t)
+            if not threaded:
+                runner.poll(r.t)
             try:
                 robot.send(out.command)
             except (CommandRejected, ControllerFault) as exc:
+                if isinstance(exc, ControllerFault) and latched_fault(robot) is None:
+                    fault = f"t={r.t:.3f}s controller fault: {exc}"  # the robot's only report
+                    if config.stop_on_fault:
+                        break
                 rejections += 1
                 if len(messages) < 5:
                     messages.append(f"t={r.t:.3f}s {type(exc).__name__}: {exc}")
             robot.wait()
-            t = float(env.be.t)
-            if robot.fault is not None:
-                fault = f"t={robot.fault.t:.3f}s controller fault: {robot.fault.reason}"
+            r = robot.read()
+            fx, fy, fz = r.wrench[:3].tolist()  # Python floats: the same arithmetic everywhere
+            max_force = max(max_force, math.sqrt(fx * fx + fy * fy + fz * fz))
+            t = r.t
+            latched = latched_fault(robot)
+            if latched is not None:
+                fault = f"t={latched.t:.3f}s controller fault: {latched.reason}"
                 if config.stop_on_fault:
                     break
-            if t_success is None and tracker.success():
+            if ev is not None and t_success is None and ev.success():
                 t_success = t
-            if t >= t_end - 1e-9 or (t_success is not None and t - t_success >= config.tail_s):
+            if t - t0 >= t_end - 1e-9 or (t_success is not None
+                                          and t - t_success >= config.tail_s):
                 break
     finally:
+        if threaded:
+            runner.stop()
         if feed is not None:
             feed.robot = None
     stats = dict(sched.stats)
     res = {
         "seed": int(seed),
-        "stages": tracker.scores(),
-        "success": bool(tracker.success()),
-        "sim_s": round(float(env.be.t), 3),
+        "stages": {} if ev is None else ev.scores(),
+        "success": None if ev is None else bool(ev.success()),
+        "sim_s": round(float(r.t - t0), 3),
         "wall_s": round(time.perf_counter() - wall0, 3),
-        "max_contact_force_n": round(robot.max_force_n, 3),
+        "max_contact_force_n": round(max_force, 3),
         "free_space_engagements": free_space_engagements(steps_t, steps_engaged, steps_f),
         "engaged_without_contact_s": round(engaged_without_contact_s(steps_t, steps_engaged,
                                                                      steps_f), 3),
         "controller_limits": {**limits.to_json(), "source": limits_source,
                               **({"overridden": sorted(config.controller_limits)}
                                  if limits_source == "override" else {})},
-        **env.task.metrics(env.be),
+        **({} if ev is None else ev.metrics()),
         "controller_fault": fault,
         "stop_reason": stop_reason,
         "command_rejections": rejections,
@@ -404,10 +496,12 @@ def run_trial(policy: Any, env: Any, seed: int, config: RolloutConfig,
         "inference_calls": len(timed.durations),
         "inference_s_mean": round(float(np.mean(timed.durations)), 5) if timed.durations else None,
     }
-    window = getattr(env, "disturbance_window", None)
-    if getattr(env, "disturbance", None) is not None:
-        res["disturbance_window"] = None if window is None else [round(float(x), 3)
-                                                                 for x in window]
+    if ev is not None:
+        res.update(ev.extras())
+    if threaded:
+        res["control_loop"] = loop_timing(np.asarray(tick_wall), missed0,
+                                          getattr(robot, "missed_ticks", None),
+                                          np.asarray(tick_cpu))
     if local is not None:
         res["local_authority_fraction"] = round(local_steps / max(steps, 1), 4)
         res["local"] = {key: int(getattr(local, key)) for key in
@@ -420,6 +514,29 @@ def run_trial(policy: Any, env: Any, seed: int, config: RolloutConfig,
     if trace is not None:
         res["trace"] = trace.arrays()
     return res
+
+
+def loop_timing(tick_wall: np.ndarray, missed_start: int | None = None,
+                missed_end: int | None = None, tick_cpu: np.ndarray | None = None) -> dict:
+    """The wall-clock regularity of a control loop from ``tick_wall``, the ``perf_counter`` time
+    (s) at the start of each tick: ``ticks``, the tick period's ``period_ms`` (``p50``, ``p99``,
+    ``max``, ms) and, when the robot counts them (``robot.missed_ticks`` at the start and the end
+    of the loop: control periods that passed without a new command), ``missed_ticks``; with
+    ``tick_cpu`` (the loop thread's ``thread_time`` at the same instants, s) ``cpu_ms``, the CPU
+    time the loop itself spent per tick (``p50``, ``p99``): what it needs of a free core."""
+    periods = 1e3 * np.diff(tick_wall) if tick_wall.size > 1 else np.zeros(0)
+    out: dict = {"ticks": int(tick_wall.size),
+                 "period_ms": ({"p50": None, "p99": None, "max": None} if periods.size == 0 else
+                               {"p50": round(float(np.percentile(periods, 50)), 4),
+                                "p99": round(float(np.percentile(periods, 99)), 4),
+                                "max": round(float(periods.max()), 4)})}
+    if tick_cpu is not None and tick_cpu.size > 1:
+        cpu = 1e3 * np.diff(tick_cpu)
+        out["cpu_ms"] = {"p50": round(float(np.percentile(cpu, 50)), 4),
+                         "p99": round(float(np.percentile(cpu, 99)), 4)}
+    if missed_start is not None and missed_end is not None:
+        out["missed_ticks"] = int(missed_end - missed_start)
+    return out
 
 
 def _quantiles_ms(ms: np.ndarray) -> dict:
@@ -524,23 +641,31 @@ def _limits_and_router(trials: list[dict], config: RolloutConfig) -> dict:
 def evaluate(policy: Any, config: RolloutConfig, env: Any = None, feed: PrivilegedFeed | None = None,
              policy_name: str = "", privileged: bool = False,
              on_trial: Callable[[int, dict], None] | None = None, pm=None,
-             local: Any = None) -> dict:
+             local: Any = None, robot: Any = None) -> dict:
     """Run ``config.trials`` trials of ``policy`` (with the ``local`` policy for method
-    ``force-policy``) and :func:`summarize` them. ``env``: a ``TaskEnv`` to reuse (closed by the
-    caller), else one is made (and closed here); ``on_trial(k, result)`` is called after each
-    trial."""
-    own = env is None
+    ``force-policy``) and :func:`summarize` them. ``robot``: a robot with an evaluator to reuse,
+    or ``env``: a ``TaskEnv`` to reuse through :class:`~fp_adapter.robot_interface.SimRobot`
+    (either closed by the caller), else the registered ``"sim"`` robot is made
+    (:func:`make_robot`; closed here); ``on_trial(k, result)`` is called after each trial."""
+    if env is not None and robot is not None:
+        raise ValueError("evaluate: give env or robot, not both")
+    own = env is None and robot is None
     if own:
-        env = make_env(config.task, config.backend, config.image_size, config.cameras, pm,
-                       config.variant)
+        robot = make_robot(config, pm)
+    elif robot is None:
+        robot = SimRobot(env)
+    ev = evaluator_of(robot)
+    if ev is None:
+        raise ValueError(f"evaluate scores trials: robot {type(robot).__name__} has no evaluator "
+                         f"(use run_trial for an unscored run)")
     try:
         results = []
         for k in range(config.trials):
-            res = run_trial(policy, env, config.seed + k, config, feed, local)
+            res = run_trial(policy, robot, config.seed + k, config, feed, local)
             results.append(res)
             if on_trial is not None:
                 on_trial(k, res)
-        return summarize(results, config, policy_name, privileged, tuple(env.task.stages))
+        return summarize(results, config, policy_name, privileged, ev.stage_names)
     finally:
         if own:
-            env.close()
+            robot.close()

@@ -400,8 +400,9 @@ class Run:
     """A built run (:func:`build_run`): the global policy ``policy`` (its ``candidate``, found
     in ``plugin_info``'s file or among the installed policies), the ``local`` policy and its
     checkpoint config, the rollout ``config``, the environment ``env`` (not reset; closed by
-    :meth:`close`) and the ``feed`` of privileged state. ``label``: the name results are filed
-    under (:func:`policy_label`)."""
+    :meth:`close`), the ``robot`` trials run against (a ``SimRobot`` over ``env``: the Robot
+    protocol and its trial evaluator) and the ``feed`` of privileged state. ``label``: the name
+    results are filed under (:func:`policy_label`)."""
 
     spec: RunSpec
     task: str
@@ -417,6 +418,7 @@ class Run:
     config: RolloutConfig
     env: Any
     label: str
+    robot: Any = None
 
     def rebuild_policy(self, seed: int) -> None:
         """(Re)build the global policy with ``seed`` in its context, paired with the local
@@ -431,10 +433,8 @@ class Run:
         validate_policy`) and the local policy on the same observation with the phi the global
         policy gave (:func:`validate_local`). Returns the validation report (the local policy's
         under ``local``); raises ``PluginError`` / :class:`LocalPolicyMismatch`."""
-        from fp_adapter.robot_interface import SimRobot
-
-        self.env.reset(seed=self.spec.seed)
-        robot = SimRobot(self.env)
+        robot = self.robot
+        robot.start(self.spec.seed)  # resets the environment with the spec's seed
         self.feed.robot = robot
         try:
             c = self.config.scheduler
@@ -506,6 +506,8 @@ def build_run(spec: RunSpec, pm=None) -> Run:
     if local is not None and cameras is not None and local.camera not in cameras:
         cameras = (*cameras, local.camera)
     config = spec.rollout_config(task, size, cameras)
+    from fp_adapter.robot_interface import SimRobot
+
     env = make_env(task, spec.backend, size, cameras, pm, spec.variant)
     try:
         if spec.video:
@@ -519,7 +521,8 @@ def build_run(spec: RunSpec, pm=None) -> Run:
         raise
     return Run(spec=spec, task=task, pm=pm, candidate=cand, module=module, plugin_info=info,
                feed=feed, context=ctx, policy=adapter, local=local, local_config=local_cfg,
-               config=config, env=env, label=policy_label(spec.policy, spec.policy_name))
+               config=config, env=env, label=policy_label(spec.policy, spec.policy_name),
+               robot=SimRobot(env))
 
 
 def _video_camera():

@@ -262,6 +262,21 @@ class TaskEnv:
             self.be.close()
             self.be = None
 
+    # -- driven tick by tick (a robot driver: fp_adapter.robot_interface.SimRobot) ---------------
+    @property
+    def t(self) -> float:
+        """Simulation time (s from reset) of the next tick."""
+        return float(self.be.t)
+
+    def tick(self) -> None:
+        """Run one 1 kHz tick of the controller's current command (its target is not advanced
+        along the twist, as a robot executes a streamed command)."""
+        self._tick()
+
+    def observation(self) -> dict:
+        """The observation dict of the latest tick (see the module docstring)."""
+        return self._obs()
+
     # -- internals ------------------------------------------------------------------------------
     def _tick(self) -> None:
         be, ctl, model = self.be, self.ctl, self.model

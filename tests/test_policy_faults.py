@@ -26,6 +26,7 @@ from fp_adapter.local_checkpoint import save_checkpoint
 from fp_adapter.local_dataset import DerivedPhi
 from fp_adapter.local_policy import LocalPolicyConfig, LocalPolicyNet
 from fp_adapter.plugin_manager import PluginError
+from fp_adapter.robot_interface import SimRobot
 from fp_adapter.rollout import RolloutConfig, make_env, run_trial
 from fp_adapter.scheduler import Observation, Scheduler, SchedulerConfig, SimulatedRunner
 from fp_adapter.scheduler_replay import InconsistentChunkPolicy, ReferencePath
@@ -248,7 +249,7 @@ def test_a_trial_whose_local_policy_never_worked_is_not_a_success():
     try:
         pol = adapt(lambda obs: {"poses": np.repeat(np.asarray(obs["tcp_pose"])[None], 10, 0),
                                  "dt": 0.1}, "hold")
-        res = run_trial(pol, env, TEST_SEED_START, cfg, local=_AlwaysFails())
+        res = run_trial(pol, SimRobot(env), TEST_SEED_START, cfg, local=_AlwaysFails())
     finally:
         env.close()
     assert res["local_inference_errors"] >= 3 and res["success"] is False
@@ -279,7 +280,7 @@ def test_a_nan_policy_stops_the_trial_with_the_reason_recorded():
         return {"poses": poses, "dt": 0.1}
 
     try:
-        res = run_trial(adapt(nan_after_one, "nan"), env, TEST_SEED_START, cfg)
+        res = run_trial(adapt(nan_after_one, "nan"), SimRobot(env), TEST_SEED_START, cfg)
     finally:
         env.close()
     assert res["stop_reason"] is not None and "kept failing" in res["stop_reason"]

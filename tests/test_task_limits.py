@@ -13,6 +13,7 @@ from fp_adapter.hybrid_controller import (
     ControllerSettings,
     MotionForceCommand,
 )
+from fp_adapter.robot_interface import SimRobot
 from fp_adapter.rollout import RolloutConfig, resolve_contact_limits, run_trial
 from sims.tasks import TASKS
 from sims.tasks.base import ContactLimits
@@ -122,7 +123,8 @@ def _sent(task: str, **kw) -> tuple[dict, list[MotionForceCommand]]:
                         latency_s=0.05, **kw)
     env = make_env(task, "pybullet", 16, ("global",))
     try:
-        res = run_trial(_Hold(), env, 3, cfg, on_step=lambda e, r, out: cmds.append(out.command))
+        res = run_trial(_Hold(), SimRobot(env), 3, cfg,
+                        on_step=lambda e, r, out: cmds.append(out.command))
     finally:
         env.close()
     return res, cmds
