@@ -3,7 +3,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.fp-adapter-installed
 
-.PHONY: install demo press test test-slow lint bench reproduce
+.PHONY: install demo press test test-claims test-slow lint bench reproduce
 install: $(STAMP)
 $(STAMP): pyproject.toml scripts/install.sh
 	bash scripts/install.sh $(VENV)
@@ -15,8 +15,16 @@ demo: install
 press: install
 	$(BIN)/python examples/press_and_slide.py --backend pybullet --plot press_and_slide.png
 
+# The default suite, then ruff: timing-free, so it passes on a loaded machine.
 test: install
 	$(BIN)/python -m pytest -q
+	$(BIN)/ruff check .
+
+# The slow tests behind the README's figures: expert success >= 95% per task and backend (20
+# seeds), the interaction-frame recovery figures, and the shipped checkpoints' success.
+CLAIM_TESTS := tests/test_tasks.py tests/test_labelling.py tests/test_shipped_checkpoints.py
+test-claims: install
+	$(BIN)/python -m pytest -q -m slow $(CLAIM_TESTS)
 
 test-slow: install
 	$(BIN)/python -m pytest -q -m slow

@@ -25,6 +25,7 @@ from fp_adapter.spatial import (
     continuous_signs,
     matrix_to_quat_rows,
     matrix_to_rotvec,
+    quat_slerp_rows,
     unit_quats_to_matrices,
 )
 
@@ -35,7 +36,6 @@ __all__ = [
     "validate_chunk",
     "resample_to_grid",
     "grid_index",
-    "quats_to_matrices",
     "matrices_to_quats",
     "rotvecs_to_matrices",
     "matrices_to_rotvecs",
@@ -164,11 +164,6 @@ def grid_index(t: float, dt: float) -> int:
     return int(round(t / dt))
 
 
-def quats_to_matrices(q: np.ndarray) -> np.ndarray:
-    """(N, 4) unit quaternions ``[w, x, y, z]`` -> (N, 3, 3) rotation matrices."""
-    return unit_quats_to_matrices(q)
-
-
 def matrices_to_quats(R: np.ndarray) -> np.ndarray:
     """(N, 3, 3) rotations -> (N, 4) unit quaternions ``[w, x, y, z]``, sign made continuous."""
     q = np.empty((R.shape[0], 4))
@@ -267,23 +262,14 @@ def _hermite(t: np.ndarray, x: np.ndarray, tq: np.ndarray) -> np.ndarray:
     return _Hermite(t, tq)(x)
 
 
-def _slerp(t: np.ndarray, q: np.ndarray, tq: np.ndarray) -> np.ndarray:
+def _piecewise_slerp(t: np.ndarray, q: np.ndarray, tq: np.ndarray) -> np.ndarray:
     """Piecewise slerp of sign-continuous unit quaternions ``q`` (N, 4) at ``tq``."""
     n = t.shape[0]
     if n == 1:
         return np.repeat(q, tq.shape[0], axis=0)
     i = np.clip(np.searchsorted(t, tq, side="right") - 1, 0, n - 2)
     s = np.clip((tq - t[i]) / (t[i + 1] - t[i]), 0.0, 1.0)
-    a, b = q[i], q[i + 1]
-    c = np.clip(np.sum(a * b, axis=1), -1.0, 1.0)
-    th = np.arccos(c)
-    sn = np.sin(th)
-    lin = sn < 1e-9
-    sn = np.where(lin, 1.0, sn)
-    wa = np.where(lin, 1.0 - s, np.sin((1.0 - s) * th) / sn)
-    wb = np.where(lin, s, np.sin(s * th) / sn)
-    out = wa[:, None] * a + wb[:, None] * b
-    return out / np.linalg.norm(out, axis=1, keepdims=True)
+    return quat_slerp_rows(q[i], q[i + 1], s)
 
 
 def resample_to_grid(chunk: ActionChunk, dt: float, chunk_id: int = 0) -> GridChunk:
@@ -306,14 +292,14 @@ def resample_to_grid(chunk: ActionChunk, dt: float, chunk_id: int = 0) -> GridCh
         out = np.empty((tq.shape[0], 7))
         interp = _Hermite(t, tq)  # positions and rotation vectors share the time terms
         out[:, :3] = interp(poses[:, :3])
-        R = quats_to_matrices(poses[:, 3:])
+        R = unit_quats_to_matrices(poses[:, 3:])
         R0 = R[0]
         rv = matrices_to_rotvecs(R0.T @ R)
         if np.max(np.linalg.norm(rv, axis=1)) <= MAX_CHART_ANGLE:
             Rq = R0 @ rotvecs_to_matrices(interp(rv))
             out[:, 3:] = matrices_to_quats(Rq)
         else:
-            out[:, 3:] = _slerp(t, poses[:, 3:], tq)
+            out[:, 3:] = _piecewise_slerp(t, poses[:, 3:], tq)
         if chunk.gripper is None:
             grip = np.full(tq.shape[0], np.nan)
         else:
@@ -338,7 +324,7 @@ def pose_derivatives(poses: np.ndarray, dt: float) -> tuple[np.ndarray, ...]:
     if k < 2:
         return v, a, w, al
     p = poses[:, :3]
-    R = quats_to_matrices(poses[:, 3:])
+    R = unit_quats_to_matrices(poses[:, 3:])
     step = matrices_to_rotvecs(R[1:] @ np.transpose(R[:-1], (0, 2, 1)))  # (k-1, 3)
     v[0] = (p[1] - p[0]) / dt
     v[-1] = (p[-1] - p[-2]) / dt

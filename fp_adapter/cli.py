@@ -14,9 +14,10 @@ import traceback
 import click
 
 from fp_adapter import __version__
+from fp_adapter.methods import FRAME_METHODS, RUN_METHODS
 
 BACKENDS = click.Choice(["pybullet", "sapien"])
-METHODS = ("global", "global+scheduler", "force-policy")  # fp_adapter.rollout.METHODS
+RUN_METHOD_CHOICE = click.Choice(RUN_METHODS)
 TARGETS = click.Choice(["commanded", "measured"])  # fp_adapter.local_dataset.TARGETS
 TARGETS_HELP = ("Learn the motion targets from the demonstrations' commanded poses (their "
                 "command stream; an episode without one is an error) or their measured TCP poses.")
@@ -404,7 +405,7 @@ def _run_options(f):
             click.option("--local", "local_ckpt", default=None, metavar="CKPT",
                          help="Local force policy checkpoint (`fp-adapter train`): method "
                               "force-policy."),
-            click.option("--method", type=click.Choice(METHODS), default=None,
+            click.option("--method", type=RUN_METHOD_CHOICE, default=None,
                          help="global: the global policy alone, sequential execution; "
                               "global+scheduler; force-policy [default: force-policy with "
                               "--local, else global+scheduler]."),
@@ -751,10 +752,7 @@ def train_global_cmd(ctx: click.Context, demos: str, out: str, epochs: int, batc
         from fp_adapter.demonstrations import list_episodes
         from fp_adapter.model_selection import prepare
 
-        paths = list_episodes(demos)
-        if not paths:
-            raise ValueError(f"{demos}: no episode files (collect some with `fp-adapter "
-                             f"collect`)")
+        paths = list_episodes(demos, required=True)
         sel_task = prepare(sel, paths)
     rep = train_vision_policy(demos, out, TrainSettings(
         epochs=epochs, batch_size=batch_size, lr=lr, horizon=horizon, action_dt=action_dt,
@@ -768,12 +766,12 @@ def train_global_cmd(ctx: click.Context, demos: str, out: str, epochs: int, batc
     _emit(rep, as_json)
 
 
-FRAME_METHODS = click.Choice(["adaptive", "wrench", "twist", "power", "analytic"])
+FRAME_METHOD_CHOICE = click.Choice(FRAME_METHODS)
 
 
 @cli.command("label")
 @click.argument("directory", type=click.Path(exists=True, file_okay=False))
-@click.option("--method", type=FRAME_METHODS, default="adaptive", show_default=True,
+@click.option("--method", type=FRAME_METHOD_CHOICE, default="adaptive", show_default=True,
               help="Interaction-frame recovery: the paper's adaptive method or a baseline.")
 @click.option("--patch-samples", type=click.IntRange(1, 10000), default=None,
               help="1 kHz samples per patch [default: per task; 10, scrape 50].")
@@ -823,7 +821,7 @@ def label_cmd(directory: str, method: str, patch_samples: int | None, evaluate: 
 @click.option("--episode", "index", type=click.IntRange(min=0), required=True,
               help="0-based index K in the sorted episode list of DIRECTORY.")
 @click.option("--out", type=click.Path(dir_okay=False), required=True, help="PNG file to write.")
-@click.option("--method", type=FRAME_METHODS, default="adaptive", show_default=True,
+@click.option("--method", type=FRAME_METHOD_CHOICE, default="adaptive", show_default=True,
               help="Recovery method (the episode's stored labels of it are used if present).")
 def plot_frames_cmd(directory: str, index: int, out: str, method: str) -> None:
     """Plot recovered vs ground-truth interaction-frame axes of one episode, modes as a band."""
@@ -905,7 +903,7 @@ def train_cmd(ctx: click.Context, directory: str, out_dir: str, epochs: int, bat
     _check_output_dir(out_dir)
     sel = None
     if select["select_every"]:
-        from fp_adapter.local_dataset import list_training_episodes
+        from fp_adapter.demonstrations import list_episodes
         from fp_adapter.model_selection import (
             check_resumed_candidates,
             local_selection_policy,
@@ -916,7 +914,7 @@ def train_cmd(ctx: click.Context, directory: str, out_dir: str, epochs: int, bat
             select_policy, global_file, parse_options(global_options),
             parse_options(select_options))
         sel = _selection_spec(ctx, "local", select, policy=policy, options=opts)
-        sel_task = prepare(sel, list_training_episodes(directory))
+        sel_task = prepare(sel, list_episodes(directory, required=True))
         if resume:
             check_resumed_candidates(out_dir, epochs, sel.every)
     else:
@@ -927,9 +925,7 @@ def train_cmd(ctx: click.Context, directory: str, out_dir: str, epochs: int, bat
         from fp_adapter.local_dataset import PolicyPhi
         from fp_adapter.run_spec import RunSpec, build_policy
 
-        eps = list_episodes(directory)
-        if not eps:
-            raise click.ClickException(f"{directory}: no episode files (episode_*.h5)")
+        eps = list_episodes(directory, required=True)
         first = load_episode(eps[0])
         cand, _, _, _, adapter = build_policy(RunSpec(
             task=first.task, backend=first.backend, policy=global_file,

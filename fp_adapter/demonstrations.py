@@ -113,13 +113,10 @@ which also reclaims the space of replaced labels) and ``os.replace``-s it over t
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import os
 import re
-import secrets
-import socket
 import statistics
 import time
 import zlib
@@ -133,6 +130,15 @@ import h5py
 import numpy as np
 
 from fp_adapter import __version__
+from fp_adapter.atomic_io import (
+    TEMP_RE,
+    atomic_write_with,
+    commit_new,
+    commit_replace,
+    save_figure_atomic,
+    temp_path,
+)
+from fp_adapter.camera import CameraImage
 
 __all__ = [
     "SCHEMA_VERSION",
@@ -154,13 +160,10 @@ __all__ = [
     "StateStream",
     "GroundTruthFrames",
     "ImageSequence",
-    "ImageFrame",
     "Labels",
     "episode_filename",
     "episode_index",
     "claim_path",
-    "temp_owner",
-    "HOST_TAG",
     "load_episode",
     "list_episodes",
     "list_temp_files",
@@ -168,7 +171,6 @@ __all__ = [
     "load_labels",
     "inspect_dir",
     "duplicate_seeds",
-    "save_figure_atomic",
     "plot_episode",
     "depth_to_mm",
     "mm_to_depth",
@@ -187,13 +189,8 @@ DEPTH_UNIT_M = 0.001
 QUAT_TOL = 1e-4  # | |q| - 1 | allowed for stored quaternions
 ROT_TOL = 1e-4  # max |R^T R - I| and |det R - 1| allowed for stored rotations
 
-# ".<final name>.[<pid>-<host tag>-]<12 hex>.tmp" (the pid/host part since schema 2)
-_TEMP_RE = re.compile(r"^\.(?P<final>.+)\.(?:(?P<pid>\d+)-(?P<host>[0-9a-f]{8})-)?[0-9a-f]{12}\.tmp$")
 _EPISODE_RE = re.compile(r"^episode_(\d+)\.h5$")
 CLAIM_SUFFIX = ".claim"
-#: This machine's tag in temp-file names (8 hex of the host name's SHA-1): a writer's pid can only
-#: be checked on the machine it runs on.
-HOST_TAG = hashlib.sha1(socket.gethostname().encode("utf-8")).hexdigest()[:8]
 _METHOD_RE = re.compile(r"^[A-Za-z0-9_.\-]+$")
 
 # Column slices of the writer's state buffer, and each field's per-row shape.
@@ -431,69 +428,12 @@ def _check_scalar_attrs(attrs: Mapping[str, Any], where: str) -> dict[str, Any]:
     return out
 
 
-# ---------------------------------------------------------------------------------------------
-# Atomic file replacement
-# ---------------------------------------------------------------------------------------------
-def _temp_path(final: Path) -> Path:
-    """Hidden temp name next to ``final``: ``.<name>.<pid>-<host tag>-<12 hex>.tmp`` (ignored by
-    listings; the pid and :data:`HOST_TAG` tell a stale temp file from one being written)."""
-    return final.with_name(f".{final.name}.{os.getpid()}-{HOST_TAG}-{secrets.token_hex(6)}.tmp")
-
-
-def temp_owner(path: str | os.PathLike) -> tuple[int, str] | None:
-    """``(pid, host tag)`` of the writer of temp file ``path``, None when its name carries none
-    (temp files of schema-1 writers) or it is no temp file."""
-    m = _TEMP_RE.match(Path(path).name)
-    if m is None or m["pid"] is None:
-        return None
-    return int(m["pid"]), m["host"]
-
-
 def claim_path(final: str | os.PathLike) -> Path:
     """The claim file of episode name ``final``: ``.<name>.claim`` (hidden; see
     :func:`fp_adapter.recording_safety.claim_episode`). A writer renumbering its episode skips
     names that are claimed."""
     final = Path(final)
     return final.with_name(f".{final.name}{CLAIM_SUFFIX}")
-
-
-def _fsync_path(p: Path, directory: bool = False) -> None:
-    fd = os.open(p, os.O_RDONLY | (getattr(os, "O_DIRECTORY", 0) if directory else 0))
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def _fsync_dir(directory: Path) -> None:
-    try:
-        _fsync_path(directory, directory=True)
-    except OSError:  # some filesystems refuse directory fsync; the rename / link itself is atomic
-        pass
-
-
-def _commit(tmp: Path, final: Path) -> None:
-    """fsync ``tmp``, rename it onto ``final`` atomically (replacing it), fsync the directory."""
-    _fsync_path(tmp)
-    os.replace(tmp, final)
-    _fsync_dir(final.parent)
-
-
-def _commit_new(tmp: Path, final: Path) -> None:
-    """fsync ``tmp`` and give it the name ``final`` only if no file has that name: ``os.link``
-    is atomic and fails with ``FileExistsError`` (``tmp`` is then left in place for the caller).
-    Then drop the temp name and fsync the directory."""
-    _fsync_path(tmp)
-    try:
-        os.link(tmp, final)
-    except FileExistsError:
-        raise
-    except OSError as exc:
-        raise OSError(f"{final.parent}: cannot hard-link {tmp.name} to {final.name} ({exc}); "
-                      "episodes are created with os.link so that none is ever overwritten, which "
-                      "this filesystem does not support") from exc
-    tmp.unlink()
-    _fsync_dir(final.parent)
 
 
 def episode_filename(index: int) -> str:
@@ -746,8 +686,8 @@ class EpisodeWriter:
         cam.renderer.append(renderer)
 
     def add_frame(self, frame: Any) -> None:
-        """:meth:`add_image` from a ``sims.base.CameraFrame``-like object (camera, t, rgb,
-        depth, K, pose, renderer)."""
+        """:meth:`add_image` from a :class:`~fp_adapter.camera.CameraImage` (or an object with
+        its fields: camera, t, rgb, depth, K, pose, renderer)."""
         self.add_image(frame.camera, frame.t, frame.rgb, frame.depth, K=frame.K, pose=frame.pose,
                        renderer=frame.renderer)
 
@@ -794,13 +734,13 @@ class EpisodeWriter:
                 raise DemoFormatError(self.path, e.field, e.reason) from None
             if self.path.exists() and not (self.overwrite or self.renumber):
                 raise FileExistsError(f"{self.path}: appeared while recording; not overwritten")
-            tmp = _temp_path(self.path)
+            tmp = temp_path(self.path)
             try:
                 with h5py.File(tmp, "w") as f:
                     _write_root(f, self.meta, bool(success), stages_plain)
                     _write_episode_arrays(f, data, self)
                 if self.overwrite:
-                    _commit(tmp, self.path)
+                    commit_replace(tmp, self.path)
                 else:
                     self.path = self._link_new(tmp)
             except BaseException:
@@ -816,7 +756,7 @@ class EpisodeWriter:
         final = self.path
         while True:
             try:
-                _commit_new(tmp, final)
+                commit_new(tmp, final)
                 return final
             except FileExistsError:
                 if not self.renumber:
@@ -1065,19 +1005,6 @@ class GroundTruthFrames:
 
 
 @dataclass
-class ImageFrame:
-    """One decoded frame: ``rgb`` uint8 HxWx3, ``depth`` float32 HxW m (NaN = none) or None."""
-
-    camera: str
-    t: float
-    rgb: np.ndarray
-    depth: np.ndarray | None
-    K: np.ndarray
-    pose: np.ndarray
-    renderer: str
-
-
-@dataclass
 class Labels:
     """One ``/labels/<method>`` group: arrays with ``L`` rows keyed by name, and attributes."""
 
@@ -1135,12 +1062,12 @@ class ImageSequence:
     def __len__(self) -> int:
         return len(self.t)
 
-    def __getitem__(self, i: int) -> ImageFrame:
+    def __getitem__(self, i: int) -> CameraImage:
         i = self._index(i)
         with _open(self.path) as f:
             return self._decode(f, i)
 
-    def __iter__(self) -> Iterator[ImageFrame]:
+    def __iter__(self) -> Iterator[CameraImage]:
         if not len(self):
             return
         with _open(self.path) as f:
@@ -1170,7 +1097,7 @@ class ImageSequence:
                                       f"{kind}_crc32[{i}] = {int(crc[i]):08x}: corrupt bytes")
         return blob
 
-    def _decode(self, f: h5py.File, i: int) -> ImageFrame:
+    def _decode(self, f: h5py.File, i: int) -> CameraImage:
         base = f"cameras/{self.camera}"
         bgr = cv2.imdecode(self._blob(f, "rgb", i), cv2.IMREAD_COLOR)
         if bgr is None or bgr.shape != (self.height, self.width, 3):
@@ -1183,7 +1110,7 @@ class ImageSequence:
                 raise DemoFormatError(self.path, f"{base}/depth_data[{i}]",
                                       f"does not decode to a {self.height}x{self.width} uint16 PNG")
             depth = mm_to_depth(mm)
-        return ImageFrame(self.camera, float(self.t[i]), cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB),
+        return CameraImage(self.camera, float(self.t[i]), cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB),
                           depth, self.K[i], self.pose[i], str(self.renderer[i]))
 
 
@@ -1398,21 +1325,26 @@ def _natural_key(p: Path) -> list:
     return [int(s) if s.isdigit() else s for s in re.split(r"(\d+)", p.name)]
 
 
-def list_episodes(directory: str | os.PathLike) -> list[Path]:
+def list_episodes(directory: str | os.PathLike, required: bool = False) -> list[Path]:
     """Episode files (``*.h5``, not hidden) of ``directory``, in natural name order; temp files
-    of interrupted writes (``.<name>.<token>.tmp``) are never listed."""
+    of interrupted writes (``.<name>.<token>.tmp``) are never listed. ``FileNotFoundError`` when
+    ``directory`` is none; with ``required``, ``ValueError`` when it holds no episode (for the
+    commands that need demonstrations)."""
     d = Path(directory)
     if not d.is_dir():
         raise FileNotFoundError(f"{d}: no such directory")
     eps = [p for p in d.iterdir()
            if p.suffix == EPISODE_SUFFIX and not p.name.startswith(".") and p.is_file()]
+    if required and not eps:
+        raise ValueError(f"{d}: no episode files (episode_*.h5; collect some with "
+                         "`fp-adapter collect`)")
     return sorted(eps, key=_natural_key)
 
 
 def list_temp_files(directory: str | os.PathLike) -> list[Path]:
     """Leftover temp files of interrupted writes in ``directory`` (safe to delete when no writer
     is running)."""
-    return sorted(p for p in Path(directory).iterdir() if _TEMP_RE.match(p.name))
+    return sorted(p for p in Path(directory).iterdir() if TEMP_RE.match(p.name))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1587,14 +1519,15 @@ class CommandStream:
         ``t`` (s): the row's pose, advanced along its twist for ``t - t[i]`` where
         ``target_hold`` is set (``p + v dt``, ``exp(w dt) R``: the first-order hold of
         ``sims.env``, exact at the 1 kHz ticks), the row's pose where it is not."""
-        from fp_adapter.action_chunk import matrices_to_quats, quats_to_matrices, rotvecs_to_matrices
+        from fp_adapter.action_chunk import matrices_to_quats, rotvecs_to_matrices
+        from fp_adapter.spatial import unit_quats_to_matrices
 
         q = np.atleast_1d(np.asarray(t, dtype=np.float64))
         i = self.index_at(q)
         dt = np.where(self.target_hold[i], q - self.t[i], 0.0)[:, None]
         tw = self.twist[i]
         p = self.pose[i, :3] + tw[:, :3] * dt
-        R = rotvecs_to_matrices(tw[:, 3:] * dt) @ quats_to_matrices(self.pose[i, 3:])
+        R = rotvecs_to_matrices(tw[:, 3:] * dt) @ unit_quats_to_matrices(self.pose[i, 3:])
         quat = matrices_to_quats(R)
         flip = (quat * self.pose[i, 3:]).sum(axis=1) < 0  # keep the row's hemisphere
         quat[flip] *= -1.0
@@ -1710,7 +1643,7 @@ def _validate_labels(a: Mapping[str, np.ndarray], attrs: Mapping[str, Any], base
     if "R" in a:
         _check_rotations(a["R"], f"{base}/R")
     if "rot6d" in a:
-        _check_rotations(_rot6d_to_matrix(a["rot6d"]), f"{base}/rot6d")
+        _check_rotations(_rot6d_columns_as_matrix(a["rot6d"]), f"{base}/rot6d")
         if "R" in a:
             err = np.abs(a["rot6d"] - np.concatenate([a["R"][:, :, 0], a["R"][:, :, 1]], axis=1))
             _need(bool((err < 1e-6).all()), f"{base}/rot6d", "differs from [R[:,0], R[:,1]]")
@@ -1737,7 +1670,7 @@ def _validate_labels(a: Mapping[str, np.ndarray], attrs: Mapping[str, Any], base
                   f"unknown values {sorted(vals - set(vocab))}; allowed {list(vocab)}")
 
 
-def _rot6d_to_matrix(r6: np.ndarray) -> np.ndarray:
+def _rot6d_columns_as_matrix(r6: np.ndarray) -> np.ndarray:
     """Columns [x, y, x cross y] of the stored rot6d (no re-orthogonalisation: it is a check)."""
     x, y = r6[:, :3], r6[:, 3:]
     return np.stack([x, y, np.cross(x, y)], axis=2)
@@ -1800,8 +1733,9 @@ def write_labels(path: str | os.PathLike, method: str, arrays: Mapping[str, Any]
         _validate_labels(arr, attrs_ok, base, (float(ep.state.t[0]), float(ep.state.t[-1])))
     except _FieldError as e:
         raise DemoFormatError(path, e.field, e.reason) from None
-    tmp = _temp_path(path)
-    try:
+
+    def copy_with_labels(tmp: Path) -> None:
+        """The episode at ``tmp``: ``path`` with ``/labels/<method>`` replaced."""
         with h5py.File(path, "r") as src, h5py.File(tmp, "w") as dst:
             for k, v in src.attrs.items():
                 dst.attrs[k] = v
@@ -1822,11 +1756,8 @@ def write_labels(path: str | os.PathLike, method: str, arrays: Mapping[str, Any]
         if (after.st_ino, after.st_mtime_ns, after.st_size) != (
                 before.st_ino, before.st_mtime_ns, before.st_size):
             raise RuntimeError(f"{path}: changed while labels were written; not replaced")
-        _commit(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    return path
+
+    return atomic_write_with(path, copy_with_labels)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1988,19 +1919,6 @@ def plot_episode(path: str | os.PathLike, out_png: str | os.PathLike) -> Path:
     fig.suptitle(f"{ep.path.name}: {ep.task} on {ep.backend}, seed {ep.seed}, "
                  f"{'success' if ep.success else 'failure'}", fontsize=10)
     return save_figure_atomic(fig, out)
-
-
-def save_figure_atomic(fig, out: str | os.PathLike, dpi: int = 100) -> Path:
-    """Save a matplotlib figure as PNG via a temp file + rename (never a half-written file)."""
-    out = Path(out)
-    tmp = _temp_path(out)
-    try:
-        fig.savefig(tmp, format="png", dpi=dpi)
-        _commit(tmp, out)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    return out
 
 
 def _plot_timeline(ax, ep: Episode) -> None:

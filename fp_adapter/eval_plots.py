@@ -14,7 +14,7 @@ The scalar band ``[lo, hi]`` is the ``q[0]`` / ``q[-1]`` quantile (default 10th 
 percentile) of ``|f|`` over all in-contact samples of all demonstrations (raw 1 kHz samples).
 
 Figures use matplotlib's Agg canvas (no display) and are written atomically
-(:func:`fp_adapter.demonstrations.save_figure_atomic`).
+(:func:`fp_adapter.atomic_io.save_figure_atomic`).
 """
 
 from __future__ import annotations
@@ -27,9 +27,10 @@ from typing import Any
 
 import numpy as np
 
-from fp_adapter.demonstrations import list_episodes, load_episode, save_figure_atomic
+from fp_adapter.atomic_io import save_figure_atomic
+from fp_adapter.demonstrations import list_episodes, load_episode
+from fp_adapter.methods import RUN_METHODS
 from fp_adapter.report import (
-    METHODS,
     ci95,
     group_results,
     is_nominal,
@@ -126,9 +127,7 @@ def demo_force_band(demo_dir: str | os.PathLike, contact_n: float = 1.0, dt: flo
                     q: Sequence[float] = (0.1, 0.5, 0.9), min_demos: int = 3) -> dict[str, Any]:
     """:func:`force_band` of the episodes in ``demo_dir`` (``state.t`` s, ``|state.wrench[:, :3]|``
     N); adds ``demo_dir``. Raises ``ValueError`` for a directory without episodes."""
-    paths = list_episodes(demo_dir)
-    if not paths:
-        raise ValueError(f"{demo_dir}: no episode files")
+    paths = list_episodes(demo_dir, required=True)
     series = []
     for p in paths:
         ep = load_episode(p)
@@ -293,7 +292,7 @@ def plot_stage_bars(results: list[dict], out_png: str | os.PathLike,
     groups = [g for g in group_results(results) if is_nominal(g)]
     if not groups:
         raise ValueError("no results under nominal conditions (default object, no disturbance)")
-    groups.sort(key=lambda g: (METHODS.index(g.method), g.policy, g.labels or "", g.backend))
+    groups.sort(key=lambda g: (RUN_METHODS.index(g.method), g.policy, g.labels or "", g.backend))
     tasks = task_order({g.task for g in groups})
     labels = list(dict.fromkeys(row_label(g) for g in groups))
     width = 0.8 / len(labels)

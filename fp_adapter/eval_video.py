@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import os
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
+
+from fp_adapter.atomic_io import atomic_write_with
 
 __all__ = ["annotate", "write_video"]
 
@@ -39,11 +40,10 @@ def write_video(path: str | os.PathLike, frames: Sequence[np.ndarray] | np.ndarr
         raise ValueError(f"{path}: frames must be (N>0, H, W, 3) uint8, got {frames.shape}")
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".mp4", dir=path.parent)
-    os.close(fd)
-    try:
-        h, w = frames.shape[1:3]
-        vw = cv2.VideoWriter(tmp, cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (w, h))
+    h, w = frames.shape[1:3]
+
+    def encode(tmp: Path) -> None:
+        vw = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (w, h))
         if not vw.isOpened():
             raise RuntimeError(f"{path}: OpenCV cannot open an mp4v writer")
         try:
@@ -51,11 +51,7 @@ def write_video(path: str | os.PathLike, frames: Sequence[np.ndarray] | np.ndarr
                 vw.write(cv2.cvtColor(fr.astype(np.uint8), cv2.COLOR_RGB2BGR))
         finally:
             vw.release()
-        if os.path.getsize(tmp) == 0:
+        if not tmp.is_file() or tmp.stat().st_size == 0:
             raise RuntimeError(f"{path}: OpenCV wrote an empty video")
-        os.chmod(tmp, 0o644)  # mkstemp creates 0600
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+
+    return atomic_write_with(path, encode, suffix=".mp4")  # OpenCV picks the container by suffix

@@ -3,7 +3,7 @@
 A :class:`~fp_adapter.run_spec.RunSpec` (``EvalSpec`` here) names the task (and object
 ``variant``), the backend, the global policy (a plug-in file or an installed policy name; the
 reference plug-ins by name, see :data:`REFERENCE_POLICIES`), the method
-(:data:`fp_adapter.rollout.METHODS`) and, for ``force-policy``, the local-policy checkpoint, with
+(:data:`fp_adapter.methods.RUN_METHODS`) and, for ``force-policy``, the local-policy checkpoint, with
 every other option of the run (:mod:`fp_adapter.run_spec`). Trial ``k`` uses layout seed
 ``seed + k``: use seeds the demonstrations did not (the collection commands in the README use
 500-3100; evaluations start at 20000).
@@ -448,7 +448,7 @@ class _NameSpec:
 
 
 def _write_json_atomic(path: Path, obj: Any) -> None:
-    from fp_adapter.local_checkpoint import atomic_write
+    from fp_adapter.atomic_io import atomic_write
 
     path.parent.mkdir(parents=True, exist_ok=True)
     atomic_write(path, (json.dumps(obj, indent=1, default=_json_default) + "\n").encode())
@@ -463,7 +463,7 @@ def _json_default(o: Any) -> Any:
 
 
 def _save_npz_atomic(path: Path, arrays: dict[str, np.ndarray]) -> None:
-    from fp_adapter.local_checkpoint import atomic_write
+    from fp_adapter.atomic_io import atomic_write
 
     buf = io.BytesIO()
     np.savez_compressed(buf, **arrays)

@@ -2,7 +2,8 @@
 four baselines of its IF-recovery evaluation (paper VI-B Q4, "IF Recovery Evaluation").
 
 Every method is a function ``(signals: PatchSignals, params: FrameParams) -> FrameEstimate``
-registered in :data:`METHODS` under its CLI name and called through :func:`recover_frames`:
+registered in :data:`FRAME_RECOVERY` under its CLI name (:data:`fp_adapter.methods.FRAME_METHODS`)
+and called through :func:`recover_frames`:
 
 * ``adaptive`` (the paper, III-B / IV-A): the power source of each patch comes from outside (the
   ``fp_classify_power_source`` hook; :mod:`fp_adapter.power_source`), then the matching
@@ -61,13 +62,14 @@ from fp_adapter.interaction_frame import (
     build_frame,
     recover_interaction_frame,
 )
+from fp_adapter.spatial import quats_to_matrices
 
 __all__ = [
     "PatchSignals",
     "FrameParams",
     "FrameEstimate",
     "FrameMethod",
-    "METHODS",
+    "FRAME_RECOVERY",
     "recover_frames",
     "adaptive_frames",
     "wrench_only_frames",
@@ -75,7 +77,6 @@ __all__ = [
     "power_based_frames",
     "analytic_frames",
     "super_fibonacci_quaternions",
-    "quat_wxyz_to_matrix",
 ]
 
 
@@ -183,18 +184,6 @@ def super_fibonacci_quaternions(n: int) -> np.ndarray:
     return np.stack([r * np.sin(a), r * np.cos(a), R * np.sin(b), R * np.cos(b)], axis=1)
 
 
-def quat_wxyz_to_matrix(q: np.ndarray) -> np.ndarray:
-    """(N,4) unit quaternions ``[w, x, y, z]`` -> (N,3,3) rotation matrices."""
-    q = np.asarray(q, dtype=float)
-    q = q / np.linalg.norm(q, axis=1, keepdims=True)
-    w, x, y, z = q.T
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], axis=1),
-        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], axis=1),
-        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], axis=1),
-    ], axis=1)
-
-
 def _sym6(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Unique entries ``[S11, S22, S33, S12, S13, S23]`` of ``S = sym(a b^T)`` (..., 6)."""
     return np.stack([a[..., 0] * b[..., 0], a[..., 1] * b[..., 1], a[..., 2] * b[..., 2],
@@ -232,7 +221,7 @@ _GRID_CACHE: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 
 def _grid(n: int) -> tuple[np.ndarray, np.ndarray]:
     if n not in _GRID_CACHE:
-        R = quat_wxyz_to_matrix(super_fibonacci_quaternions(n))
+        R = quats_to_matrices(super_fibonacci_quaternions(n))
         _GRID_CACHE[n] = (R, _frame_quadrics(R))
     return _GRID_CACHE[n]
 
@@ -351,8 +340,9 @@ def analytic_frames(s: PatchSignals, p: FrameParams) -> FrameEstimate:
     return FrameEstimate(R, code, np.full(len(s), NO_SOURCE, dtype="<U11"))
 
 
-#: The methods by CLI name (``fp-adapter label --method``), the paper's first.
-METHODS: dict[str, FrameMethod] = {
+#: The frame-recovery functions by CLI name (``fp-adapter label --method``), in the order of
+#: :data:`fp_adapter.methods.FRAME_METHODS` (the paper's first).
+FRAME_RECOVERY: dict[str, FrameMethod] = {
     "adaptive": adaptive_frames,
     "wrench": wrench_only_frames,
     "twist": twist_only_frames,
@@ -363,10 +353,10 @@ METHODS: dict[str, FrameMethod] = {
 
 def recover_frames(method: str, signals: PatchSignals,
                    params: FrameParams = FrameParams()) -> FrameEstimate:
-    """Frames of ``signals`` by ``method`` (a key of :data:`METHODS`)."""
+    """Frames of ``signals`` by ``method`` (a key of :data:`FRAME_RECOVERY`)."""
     try:
-        fn = METHODS[method]
+        fn = FRAME_RECOVERY[method]
     except KeyError:
         raise ValueError(f"unknown frame-recovery method {method!r}; methods are "
-                         f"{list(METHODS)}") from None
+                         f"{list(FRAME_RECOVERY)}") from None
     return fn(signals, params)

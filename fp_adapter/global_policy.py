@@ -204,7 +204,8 @@ def derive_phi(obs: Mapping[str, Any], chunk: ActionChunk) -> np.ndarray:
     chunk's motion relative to the current TCP at 8 evenly spaced times of its span (position
     offsets in m and rotation vectors in rad, world axes) and the global camera image (or the
     first camera's) average-pooled to 4x4 per channel, in [0, 1] (zeros without an image)."""
-    from fp_adapter.action_chunk import matrices_to_rotvecs, quats_to_matrices
+    from fp_adapter.action_chunk import matrices_to_rotvecs
+    from fp_adapter.spatial import unit_quats_to_matrices
 
     p0 = np.asarray(obs["tcp_pose"], float)
     t = np.asarray(chunk.t, float)
@@ -217,7 +218,7 @@ def derive_phi(obs: Mapping[str, Any], chunk: ActionChunk) -> np.ndarray:
         raise ChunkError("malformed", "a quaternion of the chunk is zero or not finite")
     q = poses[idx, 3:] / qn
     R0 = quat_to_matrix(p0[3:] / np.linalg.norm(p0[3:]))
-    rot = matrices_to_rotvecs(quats_to_matrices(q) @ R0.T)
+    rot = matrices_to_rotvecs(unit_quats_to_matrices(q) @ R0.T)
     img = np.zeros(_PHI_POOL * _PHI_POOL * 3)
     images = obs.get("images") or {}
     frame = images.get("global") or next(iter(images.values()), None)

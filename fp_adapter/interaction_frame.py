@@ -71,7 +71,6 @@ __all__ = [
     "build_frame",
     "recover_interaction_frame",
     "relative_to_tcp",
-    "rot6d",
     "axis_angle_deg",
 ]
 
@@ -262,12 +261,6 @@ def recover_interaction_frame(f: np.ndarray, v: np.ndarray, power_source, R_ref:
 def relative_to_tcp(R_world: np.ndarray, R_tcp: np.ndarray) -> np.ndarray:
     """IF rotations relative to the TCP: ``R_tcp^T R_world`` (N,3,3); both inputs in world."""
     return np.einsum("nji,njk->nik", np.asarray(R_tcp, float), np.asarray(R_world, float))
-
-
-def rot6d(R: np.ndarray) -> np.ndarray:
-    """Continuous 6D rotation representation (Zhou et al. 2019): ``[R[:,0], R[:,1]]`` (N,6)."""
-    R = np.asarray(R, dtype=float)
-    return np.concatenate([R[:, :, 0], R[:, :, 1]], axis=1)
 
 
 def axis_angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:

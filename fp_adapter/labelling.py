@@ -60,29 +60,24 @@ import numpy as np
 import pluggy
 
 from fp_adapter import __version__
+from fp_adapter.atomic_io import save_figure_atomic
 from fp_adapter.demonstrations import (
     GT_NONE,
     DemoFormatError,
     Episode,
     list_episodes,
     load_episode,
-    save_figure_atomic,
     write_labels,
 )
-from fp_adapter.frame_baselines import (
-    METHODS,
-    FrameParams,
-    PatchSignals,
-    quat_wxyz_to_matrix,
-    recover_frames,
-)
+from fp_adapter.frame_baselines import FrameParams, PatchSignals, recover_frames
 from fp_adapter.interaction_frame import (
     CONSTRUCTION_NAMES,
     axis_angle_deg,
     relative_to_tcp,
-    rot6d,
 )
+from fp_adapter.methods import FRAME_METHODS
 from fp_adapter.power_source import classify_phases, sources_for
+from fp_adapter.spatial import matrices_to_rot6d, quats_to_matrices
 from fp_adapter.task_modes import (
     MODES,
     ModeThresholds,
@@ -209,7 +204,7 @@ def patch_signals(t_state: np.ndarray, tcp_pose: np.ndarray, twist: np.ndarray,
     pose = np.asarray(tcp_pose, float)[centre]
     sig = PatchSignals(f=wr[:, :, :3].mean(axis=1), m=wr[:, :, 3:].mean(axis=1),
                        v=tw[:, :, :3].mean(axis=1), w=tw[:, :, 3:].mean(axis=1),
-                       R_tcp=quat_wxyz_to_matrix(pose[:, 3:]), power_source=power_source,
+                       R_tcp=quats_to_matrices(pose[:, 3:]), power_source=power_source,
                        f_samples=wr[:, :, :3], v_samples=tw[:, :, :3])
     return sig, pose[:, :3]
 
@@ -283,9 +278,9 @@ def compute_labels(ep: Episode, method: str, params: LabelParams = LabelParams()
     mask, wref = control_structure(modes, f_if)
     R_rel = relative_to_tcp(est.R, sig.R_tcp)
     arrays = {
-        "t": es.t, "R": R_rel, "rot6d": rot6d(R_rel), "mask": mask, "wrench_ref": wref,
+        "t": es.t, "R": R_rel, "rot6d": matrices_to_rot6d(R_rel), "mask": mask, "wrench_ref": wref,
         "mode": modes, "power_source": est.power_source, "R_world": est.R,
-        "rot6d_world": rot6d(est.R), "origin": es.p_tcp, "phase": es.phase,
+        "rot6d_world": matrices_to_rot6d(est.R), "origin": es.p_tcp, "phase": es.phase,
         "construction": est.construction,
         "wrench_if": np.concatenate([f_if, _in_frame(est.R, sig.m)], axis=1),
         "twist_if": np.concatenate([_in_frame(est.R, sig.v), w_if], axis=1),
@@ -340,16 +335,6 @@ def _naming(path: str | os.PathLike) -> Iterator[None]:
         raise ValueError(f"{path}: {exc}") from exc
 
 
-def _episodes(directory: str | os.PathLike) -> list[Path]:
-    d = Path(directory)
-    if not d.is_dir():
-        raise FileNotFoundError(f"{d}: no such directory")
-    files = list_episodes(d)
-    if not files:
-        raise ValueError(f"{d}: no episode files (episode_*.h5)")
-    return files
-
-
 def label_dir(directory: str | os.PathLike, method: str = "adaptive",
               params: LabelParams = LabelParams(),
               pm: pluggy.PluginManager | None = None) -> dict[str, Any]:
@@ -357,11 +342,11 @@ def label_dir(directory: str | os.PathLike, method: str = "adaptive",
     each write is atomic); returns ``{dir, method, episodes, labels, modes, files}`` (mode counts
     summed over episodes). Existing ``method`` labels are replaced, broken ones included (they
     are not read); broken labels of another method stop the run, naming file and field."""
-    if method not in METHODS:
-        raise ValueError(f"unknown method {method!r}; methods are {list(METHODS)}")
+    if method not in FRAME_METHODS:
+        raise ValueError(f"unknown method {method!r}; methods are {list(FRAME_METHODS)}")
     # Compute every episode's labels first: a broken episode or plug-in then writes nothing.
     computed = []
-    for p in _episodes(directory):
+    for p in list_episodes(directory, required=True):
         ep = load_episode(p, skip_labels={method})
         with _naming(p):
             computed.append((p, *compute_labels(ep, method, params, pm)))
@@ -400,7 +385,7 @@ def _gt_power_split(f: np.ndarray, v: np.ndarray, gt_R: np.ndarray,
     return structural, dissipative
 
 
-def evaluate_episode(ep: Episode, methods: Iterable[str] = tuple(METHODS),
+def evaluate_episode(ep: Episode, methods: Iterable[str] = tuple(FRAME_METHODS),
                      params: LabelParams = LabelParams(),
                      pm: pluggy.PluginManager | None = None) -> dict[str, Any]:
     """The contact patches of ``ep``: ``{"patches": {t, phase, kind, expected (mode of the
@@ -474,7 +459,7 @@ def _power_sources(pt: Mapping[str, np.ndarray]) -> dict[str, dict[str, Any]]:
     return out
 
 
-def evaluate_dir(directory: str | os.PathLike, methods: Sequence[str] = tuple(METHODS),
+def evaluate_dir(directory: str | os.PathLike, methods: Sequence[str] = tuple(FRAME_METHODS),
                  params: LabelParams = LabelParams(),
                  pm: pluggy.PluginManager | None = None) -> dict[str, Any]:
     """Compare ``methods`` with the ground-truth frames of every episode of ``directory``.
@@ -492,13 +477,13 @@ def evaluate_dir(directory: str | os.PathLike, methods: Sequence[str] = tuple(ME
     if not methods:
         raise ValueError("no methods to evaluate")
     for m in methods:
-        if m not in METHODS:
-            raise ValueError(f"unknown method {m!r}; methods are {list(METHODS)}")
+        if m not in FRAME_METHODS:
+            raise ValueError(f"unknown method {m!r}; methods are {list(FRAME_METHODS)}")
     patch_parts: list[dict[str, np.ndarray]] = []
     method_parts: dict[str, list[dict[str, np.ndarray]]] = {m: [] for m in methods}
     tasks: dict[str, int] = {}
     skipped: list[str] = []
-    for path in _episodes(directory):
+    for path in list_episodes(directory, required=True):
         ep = load_episode(path)
         if ep.gt_frames is None or not ep.gt_frames.valid.any():
             skipped.append(path.name)
@@ -562,8 +547,8 @@ def plot_frames(path: str | os.PathLike, out_png: str | os.PathLike, method: str
         t, R, modes = lab["t"], lab["R_world"], np.char.decode(np.asarray(lab["mode"], "S"))
         source = f"stored labels/{method}"
     else:
-        if method not in METHODS:
-            raise ValueError(f"unknown method {method!r}; methods are {list(METHODS)}")
+        if method not in FRAME_METHODS:
+            raise ValueError(f"unknown method {method!r}; methods are {list(FRAME_METHODS)}")
         arrays, _ = compute_labels(ep, method, params, pm, es)
         t, R, modes, source = arrays["t"], arrays["R_world"], arrays["mode"], "computed"
     kind, gt_R = _gt_at(ep, t, params.rate_hz)

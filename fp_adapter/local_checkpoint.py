@@ -34,13 +34,13 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import secrets
 from pathlib import Path
 from typing import Any
 
 import torch
 
 from fp_adapter import __version__
+from fp_adapter.atomic_io import atomic_write
 from fp_adapter.local_dataset import DT, PROPRIO_FEATURES
 from fp_adapter.local_policy import STAT_NAMES, LocalPolicyConfig, LocalPolicyNet
 
@@ -53,7 +53,6 @@ __all__ = [
     "MODEL_LIMITS",
     "MAX_PARAMETERS",
     "CheckpointError",
-    "atomic_write",
     "canonical_json",
     "checkpoint_digest",
     "config_bytes",
@@ -107,36 +106,6 @@ class CheckpointError(ValueError):
 
     def __reduce__(self):  # picklable despite the custom signature
         return (type(self), (self.path, self.field, self.reason))
-
-
-def atomic_write(path: str | os.PathLike, data: bytes) -> Path:
-    """Write ``data`` to ``path`` through a hidden temp file + fsync + ``os.replace``. An
-    ``OSError`` (read-only, no permission, disk full) names ``path`` when the OS did not."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.{secrets.token_hex(6)}.tmp")
-    try:
-        with open(tmp, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except OSError as exc:
-        tmp.unlink(missing_ok=True)
-        if exc.filename is None and exc.errno is not None:  # e.g. ENOSPC from write()
-            raise OSError(exc.errno, exc.strerror, str(path)) from exc
-        raise
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    try:
-        fd = os.open(path.parent, os.O_RDONLY)
-    except OSError:  # pragma: no cover - platforms without directory fds
-        return path
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-    return path
 
 
 # -- hashing ------------------------------------------------------------------------------------

@@ -49,16 +49,16 @@ import cv2
 import numpy as np
 import torch
 
-from fp_adapter.action_chunk import ActionChunk, quats_to_matrices
+from fp_adapter.action_chunk import ActionChunk
 from fp_adapter.demonstrations import (
     DemoFormatError,
     Episode,
     Labels,
-    list_episodes,
     load_episode,
     load_labels,
     require_commands,
 )
+from fp_adapter.spatial import matrices_to_rot6d, rot6d_to_matrices, unit_quats_to_matrices
 
 __all__ = [
     "DT",
@@ -67,8 +67,6 @@ __all__ = [
     "EpisodeSamples",
     "LocalDataset",
     "hold_index",
-    "rot6d",
-    "rot6d_to_matrices",
     "relative_pose9",
     "proprio_features",
     "action_targets",
@@ -83,7 +81,6 @@ __all__ = [
     "load_episode_samples",
     "load_dataset",
     "split_episodes",
-    "list_training_episodes",
     "compute_stats",
 ]
 
@@ -125,7 +122,8 @@ class PoseStream:
                    wrench: np.ndarray | None = None) -> PoseStream:
         """From ``[x, y, z, qw, qx, qy, qz]`` rows."""
         pose7 = np.asarray(pose7, dtype=float)
-        return cls(np.asarray(t, dtype=float), pose7[:, :3].copy(), quats_to_matrices(pose7[:, 3:]),
+        return cls(np.asarray(t, dtype=float), pose7[:, :3].copy(),
+                   unit_quats_to_matrices(pose7[:, 3:]),
                    None if wrench is None else np.asarray(wrench, dtype=float))
 
 
@@ -135,28 +133,13 @@ def hold_index(times: np.ndarray, query: np.ndarray) -> np.ndarray:
     return np.clip(idx, 0, len(times) - 1)
 
 
-def rot6d(R: np.ndarray) -> np.ndarray:
-    """(..., 3, 3) -> (..., 6): ``[R[:, 0], R[:, 1]]``."""
-    return np.concatenate([R[..., :, 0], R[..., :, 1]], axis=-1)
-
-
-def rot6d_to_matrices(r6: np.ndarray) -> np.ndarray:
-    """(..., 6) -> (..., 3, 3) by Gram-Schmidt (columns x, y, z); the numpy twin of
-    :func:`fp_adapter.local_policy.rot6d_to_matrix`."""
-    a1, a2 = r6[..., 0:3], r6[..., 3:6]
-    b1 = a1 / np.maximum(np.linalg.norm(a1, axis=-1, keepdims=True), 1e-8)
-    a2 = a2 - (b1 * a2).sum(axis=-1, keepdims=True) * b1
-    b2 = a2 / np.maximum(np.linalg.norm(a2, axis=-1, keepdims=True), 1e-8)
-    return np.stack([b1, b2, np.cross(b1, b2)], axis=-1)
-
-
 def relative_pose9(p0: np.ndarray, R0: np.ndarray, p: np.ndarray, R: np.ndarray) -> np.ndarray:
     """Poses ``(p, R)`` (B, K, 3) / (B, K, 3, 3) relative to ``(p0, R0)`` (B, 3) / (B, 3, 3):
-    ``[R0^T (p - p0), rot6d(R0^T R)]`` -> (B, K, 9)."""
+    ``[R0^T (p - p0), matrices_to_rot6d(R0^T R)]`` -> (B, K, 9)."""
     R0t = np.swapaxes(R0, 1, 2)
     dp = np.einsum("bij,bkj->bki", R0t, p - p0[:, None, :])
     dR = np.einsum("bij,bkjl->bkil", R0t, R)
-    return np.concatenate([dp, rot6d(dR)], axis=-1)
+    return np.concatenate([dp, matrices_to_rot6d(dR)], axis=-1)
 
 
 def proprio_features(stream: PoseStream, t: np.ndarray, history: int,
@@ -547,17 +530,6 @@ def load_dataset(paths: Sequence[Path], method: str, image_size: int, history: i
     eps = [load_episode_samples(p, method, image_size, history, horizon, phi_source, camera,
                                 targets=targets) for p in it]
     return LocalDataset(eps, phi_max_age)
-
-
-def list_training_episodes(directory: str | os.PathLike) -> list[Path]:
-    """The episodes of ``directory`` (``FileNotFoundError`` / ``ValueError`` when none)."""
-    d = Path(directory)
-    if not d.is_dir():
-        raise FileNotFoundError(f"{d}: no such directory")
-    paths = list_episodes(d)
-    if not paths:
-        raise ValueError(f"{d}: no episode files (episode_*.h5)")
-    return paths
 
 
 # -- statistics ---------------------------------------------------------------------------------

@@ -48,11 +48,10 @@ from fp_adapter.local_dataset import (
     PoseStream,
     prepare_image,
     proprio_features,
-    rot6d_to_matrices,
 )
 from fp_adapter.local_policy import LocalPolicyNet, PhiConditioning, WristEncoder
 from fp_adapter.scheduler import LocalAction, Observation
-from fp_adapter.spatial import matrix_to_quat
+from fp_adapter.spatial import matrix_to_quat, rot6d_to_matrices
 
 __all__ = ["LocalForcePolicy", "fold_batchnorm", "wrist_frame"]
 

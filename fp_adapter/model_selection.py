@@ -41,13 +41,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from fp_adapter.atomic_io import atomic_write
 from fp_adapter.local_checkpoint import (
     CONFIG_FILE,
     HASH_FIELD,
-    atomic_write,
     checkpoint_digest,
     config_bytes,
 )
+from fp_adapter.methods import GLOBAL_RUN_METHODS
 from fp_adapter.seeds import TEST_SEED_START, VALIDATION_SEEDS, overlap
 
 __all__ = [
@@ -55,7 +56,6 @@ __all__ = [
     "SELECTION_FILE",
     "RULE",
     "KINDS",
-    "GLOBAL_METHODS",
     "DEFAULT_LOCAL_POLICY",
     "SelectionSpec",
     "candidate_epochs",
@@ -77,7 +77,6 @@ __all__ = [
 CANDIDATES_DIR = "candidates"
 SELECTION_FILE = "selection.json"
 KINDS = ("local", "global")
-GLOBAL_METHODS = ("global", "global+scheduler")
 #: The global policy a local policy trained on derived phi is selected with.
 DEFAULT_LOCAL_POLICY = "scripted-privileged"
 RULE = ("highest final-stage success rate on the validation seeds; ties: the higher mean number "
@@ -123,7 +122,7 @@ class SelectionSpec:
                 raise ValueError(f"selection {name} must be >= 0 s or None, got {v!r}")
         if self.max_seconds is not None and not self.max_seconds > 0:
             raise ValueError(f"--select-max-seconds must be > 0, got {self.max_seconds!r}")
-        want = ("force-policy",) if self.kind == "local" else GLOBAL_METHODS
+        want = ("force-policy",) if self.kind == "local" else GLOBAL_RUN_METHODS
         if self.method is not None and self.method not in want:
             raise ValueError(f"--select-method {self.method!r}: a {self.kind} policy is selected "
                              f"with method {' or '.join(want)}")

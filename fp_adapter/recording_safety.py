@@ -39,9 +39,9 @@ from typing import Any
 
 import h5py
 
+from fp_adapter.atomic_io import HOST_TAG, temp_owner
 from fp_adapter.demonstrations import (
     CLAIM_SUFFIX,
-    HOST_TAG,
     DemoFormatError,
     claim_path,
     duplicate_seeds,
@@ -49,7 +49,6 @@ from fp_adapter.demonstrations import (
     list_episodes,
     list_temp_files,
     load_episode,
-    temp_owner,
 )
 
 __all__ = [

@@ -40,10 +40,10 @@ from typing import Any
 import numpy as np
 from scipy import stats
 
-from fp_adapter.results import FLIP, METHODS, EvalResult
+from fp_adapter.methods import RUN_METHODS
+from fp_adapter.results import FLIP, EvalResult
 
 __all__ = [
-    "METHODS",
     "ci95",
     "ci95_halfwidth",
     "validate_result",
@@ -312,7 +312,7 @@ def _label_rank(labels: str | None) -> tuple[int, str]:
 
 def _row_key(g: Group) -> tuple:
     """Sort/identity key of a table row: method order, policy, labels, backend."""
-    return (METHODS.index(g.method), g.policy, g.privileged, _label_rank(g.labels),
+    return (RUN_METHODS.index(g.method), g.policy, g.privileged, _label_rank(g.labels),
             g.phi or "derived", g.gate_n or 0.0, g.train_backend or "", g.backend)
 
 
@@ -449,7 +449,7 @@ def _table_force_regulation(groups: Sequence[Group]) -> list[Table]:
 def _table_scheduler(groups: Sequence[Group]) -> list[Table]:
     vis = sorted((g for g in groups if is_nominal(g) and g.task == FLIP
                   and g.method in ("global", "global+scheduler")),
-                 key=lambda g: (g.policy, g.privileged, g.backend, METHODS.index(g.method)))
+                 key=lambda g: (g.policy, g.privileged, g.backend, RUN_METHODS.index(g.method)))
     if not vis:
         return []
     names = vis[0].stage_names
@@ -660,6 +660,6 @@ def write_report(results_dir: str | os.PathLike, out_path: str | os.PathLike) ->
     results = load_results(results_dir)
     if not results:
         raise ValueError(f"{results_dir}: no result files (*.json)")
-    from fp_adapter.local_checkpoint import atomic_write
+    from fp_adapter.atomic_io import atomic_write
 
     return atomic_write(out_path, build_report(results).encode("utf-8"))

@@ -27,9 +27,10 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-__all__ = ["TrialResult", "EvalResult", "METHODS", "FLIP", "DISTURBANCE_KEYS", "json_keys"]
+from fp_adapter.methods import RUN_METHODS
 
-METHODS = ("global", "global+scheduler", "force-policy")  # fp_adapter.rollout.METHODS
+__all__ = ["TrialResult", "EvalResult", "FLIP", "DISTURBANCE_KEYS", "json_keys"]
+
 FLIP = "push-and-flip"
 DISTURBANCE_KEYS = ("force", "duration_s", "link", "trigger", "delay_s")
 NUM = "number"  # a finite int or float, not a bool
@@ -245,8 +246,9 @@ class EvalResult:
         """The result of the JSON object ``d``, every field checked: raises
         ``ValueError("<where>: <field>: <reason>")``."""
         kw = _load_fields(cls, d, where, "")
-        if kw["method"] not in METHODS:
-            raise ValueError(f"{where}: method: {kw['method']!r} is not one of {list(METHODS)}")
+        if kw["method"] not in RUN_METHODS:
+            raise ValueError(f"{where}: method: {kw['method']!r} is not one of "
+                             f"{list(RUN_METHODS)}")
         names = kw["stage_names"]
         if not names or not all(isinstance(n, str) for n in names) or len(set(names)) != len(names):
             raise ValueError(f"{where}: stage_names: must be a non-empty list of distinct strings")

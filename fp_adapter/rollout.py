@@ -18,7 +18,7 @@ trial ends at the task's duration (or ``max_duration_s``), ``tail_s`` after succ
 controller latches a fault. The simulated robot comes from the robot registry (``"sim"``,
 :func:`make_robot`): this module never imports a simulator.
 
-**Methods** (``RolloutConfig.method``, :data:`METHODS`):
+**Methods** (``RolloutConfig.method``, :data:`fp_adapter.methods.RUN_METHODS`):
 
 * ``"global"``: the global policy alone, executed the conventional way: blocking inference, each
   chunk played from its start, linear interpolation (the paper's vision-only baselines);
@@ -76,6 +76,7 @@ import numpy as np
 from fp_adapter.contact_limits import ContactLimits
 from fp_adapter.free_space import engaged_without_contact_s, free_space_engagements
 from fp_adapter.hybrid_controller import CommandRejected, ControllerFault
+from fp_adapter.methods import RUN_METHODS
 from fp_adapter.robot_interface import (
     RobotInterface,
     SimRobot,
@@ -94,7 +95,6 @@ from fp_adapter.scheduler import (
 
 __all__ = [
     "METHOD",
-    "METHODS",
     "scheduler_config",
     "resolve_contact_limits",
     "check_limit_overrides",
@@ -111,7 +111,6 @@ __all__ = [
 ]
 
 METHOD = "global+scheduler"  # the default
-METHODS = ("global", "global+scheduler", "force-policy")
 METHOD_NOTES = {
     "global": "global policy alone, sequential execution (blocking inference, linear "
               "interpolation), position control",
@@ -165,8 +164,9 @@ class RolloutConfig:
     runner: str = "simulated"
 
     def __post_init__(self) -> None:
-        if self.method not in METHODS:
-            raise ValueError(f"unknown method {self.method!r}; methods are {', '.join(METHODS)}")
+        if self.method not in RUN_METHODS:
+            raise ValueError(f"unknown method {self.method!r}; methods are "
+                             f"{', '.join(RUN_METHODS)}")
         if self.runner not in RUNNERS:
             raise ValueError(f"unknown runner {self.runner!r}; runners are {', '.join(RUNNERS)}")
         if self.runner == "threaded" and (self.latency_s is not None

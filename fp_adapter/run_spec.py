@@ -3,7 +3,7 @@ wrap``, the workers of ``fp-adapter eval``, ``train --global-policy``, model sel
 examples), in the manner of LeRobot's config / ``make_policy`` pairing.
 
 :class:`RunSpec` holds everything a run is made of: the task (and object ``variant``), the
-backend, the method (:data:`fp_adapter.rollout.METHODS`), the global policy (a plug-in file, an
+backend, the method (:data:`fp_adapter.methods.RUN_METHODS`), the global policy (a plug-in file, an
 installed policy's name or a name of :data:`REFERENCE_POLICIES`; ``policy_name`` picks one of
 several in a file; ``options`` go to its factory), the local force policy checkpoint, the
 injected latencies, the validation deadline, the router and its contact gate, controller-limit
@@ -35,6 +35,7 @@ from fp_adapter.global_policy import (
     select_candidate,
     validate_policy,
 )
+from fp_adapter.methods import RUN_METHODS
 from fp_adapter.plugin_manager import (
     PluginError,
     load_plugin_file,
@@ -42,7 +43,6 @@ from fp_adapter.plugin_manager import (
     registrations,
 )
 from fp_adapter.rollout import (
-    METHODS,
     PrivilegedFeed,
     RolloutConfig,
     check_limit_overrides,
@@ -146,8 +146,8 @@ class RunSpec:
             raise ValueError("give a policy FILE, or --policy NAME of an installed policy "
                              "(see `fp-adapter plugins`)")
         method = self.method or default_method(self.local)
-        if method not in METHODS:
-            raise ValueError(f"unknown method {method!r}; methods are {', '.join(METHODS)}")
+        if method not in RUN_METHODS:
+            raise ValueError(f"unknown method {method!r}; methods are {', '.join(RUN_METHODS)}")
         if (method == "force-policy") != (self.local is not None):
             raise ValueError("method force-policy needs --local CKPT (a local force policy "
                              "checkpoint)" if self.local is None else

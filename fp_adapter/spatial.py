@@ -28,6 +28,11 @@ __all__ = [
     "unit_quats",
     "quat_to_matrix_rows",
     "unit_quats_to_matrices",
+    "quats_to_matrices",
+    "matrices_to_rot6d",
+    "rot6d_to_matrices",
+    "quat_slerp_rows",
+    "rotation_slerp",
     "matrix_to_quat_rows",
     "quat_from_xyzw",
     "quat_to_xyzw",
@@ -190,6 +195,53 @@ def unit_quats_to_matrices(q: np.ndarray) -> np.ndarray:
     R[:, 2, 1] = 2 * (y * z + w * x)
     R[:, 2, 2] = 1 - 2 * (x * x + y * y)
     return R
+
+
+def quats_to_matrices(q: np.ndarray) -> np.ndarray:
+    """(N, 4) or (4,) quaternions ``[w, x, y, z]`` of any non-zero norm -> (N, 3, 3) rotation
+    matrices: each row divided by its ``np.linalg.norm``, then :func:`unit_quats_to_matrices`.
+    (:func:`quat_to_matrix_rows` instead reproduces :func:`quat_to_matrix` row by row, to the
+    bit, for the 1 kHz paths that mix the two.)"""
+    q = np.atleast_2d(np.asarray(q, dtype=float))
+    return unit_quats_to_matrices(q / np.linalg.norm(q, axis=1, keepdims=True))
+
+
+def matrices_to_rot6d(R: np.ndarray) -> np.ndarray:
+    """Continuous 6D rotation representation (Zhou et al. 2019) of rotations (..., 3, 3): the
+    first two columns ``[R[..., :, 0], R[..., :, 1]]`` (..., 6)."""
+    R = np.asarray(R, dtype=float)
+    return np.concatenate([R[..., :, 0], R[..., :, 1]], axis=-1)
+
+
+def rot6d_to_matrices(r6: np.ndarray) -> np.ndarray:
+    """(..., 6) ``[x; y]`` column pairs -> (..., 3, 3) rotations by Gram-Schmidt (columns x, y,
+    z); the numpy twin of :func:`fp_adapter.local_policy.rot6d_to_matrix` (torch, for training)."""
+    a1, a2 = r6[..., 0:3], r6[..., 3:6]
+    b1 = a1 / np.maximum(np.linalg.norm(a1, axis=-1, keepdims=True), 1e-8)
+    a2 = a2 - (b1 * a2).sum(axis=-1, keepdims=True) * b1
+    b2 = a2 / np.maximum(np.linalg.norm(a2, axis=-1, keepdims=True), 1e-8)
+    return np.stack([b1, b2, np.cross(b1, b2)], axis=-1)
+
+
+def quat_slerp_rows(a: np.ndarray, b: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """Slerp of unit quaternion pairs ``a[i]`` -> ``b[i]`` (N, 4, ``[w, x, y, z]``) at fractions
+    ``s`` (N,) in [0, 1], renormalised (N, 4). No sign flip: give sign-continuous pairs for the
+    short way; nearly equal pairs are interpolated linearly."""
+    c = np.clip(np.sum(a * b, axis=1), -1.0, 1.0)
+    th = np.arccos(c)
+    sn = np.sin(th)
+    lin = sn < 1e-9
+    sn = np.where(lin, 1.0, sn)
+    wa = np.where(lin, 1.0 - s, np.sin((1.0 - s) * th) / sn)
+    wb = np.where(lin, s, np.sin(s * th) / sn)
+    out = wa[:, None] * a + wb[:, None] * b
+    return out / np.linalg.norm(out, axis=1, keepdims=True)
+
+
+def rotation_slerp(R0: np.ndarray, R1: np.ndarray, frac: float) -> np.ndarray:
+    """Rotation ``frac`` (clipped to 0..1) of the way from ``R0`` to ``R1`` along the geodesic
+    (rotation matrices, same parent frame)."""
+    return R0 @ rotvec_to_matrix(min(max(frac, 0.0), 1.0) * matrix_to_rotvec(R0.T @ R1))
 
 
 def matrix_to_quat_rows(R: np.ndarray) -> np.ndarray:

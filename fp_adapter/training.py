@@ -45,10 +45,10 @@ import numpy as np
 import torch
 from torch import nn
 
-from fp_adapter.demonstrations import require_command_streams
+from fp_adapter.atomic_io import atomic_write
+from fp_adapter.demonstrations import list_episodes, require_command_streams
 from fp_adapter.local_checkpoint import (
     CONFIG_FILE,
-    atomic_write,
     bytes_to_tensors,
     load_checkpoint,
     read_config,
@@ -61,7 +61,6 @@ from fp_adapter.local_dataset import (
     LocalDataset,
     PhiSource,
     compute_stats,
-    list_training_episodes,
     load_dataset,
     split_episodes,
 )
@@ -394,7 +393,7 @@ def train(data_dir: str | os.PathLike, out_dir: str | os.PathLike,
     if candidate_every and not resume:
         check_no_candidates(out)
     model_cfg = model_cfg or LocalPolicyConfig()
-    paths = list_training_episodes(data_dir)
+    paths = list_episodes(data_dir, required=True)
     if episode_filter is not None:
         paths = episode_filter(paths)
     if cfg.targets == "commanded":

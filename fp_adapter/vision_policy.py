@@ -47,17 +47,19 @@ from pathlib import Path
 
 import numpy as np
 
-# One error type and one atomic writer for both kinds of checkpoint ("path: field: reason").
+from fp_adapter.atomic_io import atomic_write, save_figure_atomic
+
+# One error type for both kinds of checkpoint ("path: field: reason").
 from fp_adapter.local_checkpoint import (
     HASH_FIELD,
     CheckpointError,
-    atomic_write,
     check_checkpoint_hash,
     check_parameter_count,
     checkpoint_digest,
     config_bytes,
     read_weights,
 )
+from fp_adapter.spatial import quats_to_matrices
 
 __all__ = [
     "CHECKPOINT_FORMAT",
@@ -143,18 +145,11 @@ def camera_names(camera: str) -> tuple[str, ...]:
 
 
 # -- geometry helpers -----------------------------------------------------------------------------
-def _quat_to_R(q: np.ndarray) -> np.ndarray:
-    from fp_adapter.action_chunk import quats_to_matrices
-
-    q = np.atleast_2d(np.asarray(q, float))
-    return quats_to_matrices(q / np.linalg.norm(q, axis=1, keepdims=True))
-
-
 def pose_features(tcp_pose: np.ndarray, cfg: VisionPolicyConfig) -> np.ndarray:
     """(N, 9) network input of (N, 7) poses: normalised position and the first two columns of
     the rotation matrix (world axes)."""
     p = np.atleast_2d(np.asarray(tcp_pose, float))
-    R = _quat_to_R(p[:, 3:])
+    R = quats_to_matrices(p[:, 3:])
     pos = (p[:, :3] - np.asarray(cfg.pos_mean)) / np.asarray(cfg.pos_std)
     return np.hstack([pos, R[:, :, 0], R[:, :, 1]]).astype(np.float32)
 
@@ -259,7 +254,7 @@ def _episode_samples(ep, horizon: int, dt: float, size: int, camera: str,
 
     st = ep.state
     t, pose = st.t, st.tcp_pose
-    R_all = _quat_to_R(pose[:, 3:])
+    R_all = quats_to_matrices(pose[:, 3:])
     goal = target_stream(ep, targets)  # poses at the state times t
     seqs = [ep.images(c) for c in camera_names(camera)]
     for c, other in zip(camera_names(camera)[1:], seqs[1:], strict=True):
@@ -532,7 +527,7 @@ class VisionGlobalPolicy:
         cfg = self.cfg
         tcp = np.asarray(obs["tcp_pose"], float)
         d = out[0].numpy().astype(float) * np.asarray(cfg.delta_std) + np.asarray(cfg.delta_mean)
-        R0 = _quat_to_R(tcp[3:])[0]
+        R0 = quats_to_matrices(tcp[3:])[0]
         R = rotvecs_to_matrices(d[:, 3:]) @ R0
         poses = np.hstack([tcp[:3] + d[:, :3], matrices_to_quats(R)])
         if poses[0, 3:] @ tcp[3:] < 0:  # keep the observation's quaternion hemisphere
@@ -572,7 +567,7 @@ def _plot_losses(path: Path, train: list[float], val: list[float]) -> None:
     ax.grid(True, alpha=0.3)
     ax.legend()
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_figure_atomic(fig, path, dpi=110)
     plt.close(fig)
 
 
@@ -602,9 +597,7 @@ def train_vision_policy(demo_dir: str | os.PathLike, out_dir: str | os.PathLike,
     chosen_epochs = candidate_epochs(s.epochs, candidate_every) if candidate_every else []
     if chosen_epochs:
         check_no_candidates(out_dir)
-    paths = list_episodes(demo_dir)
-    if not paths:
-        raise ValueError(f"{demo_dir}: no episode files (collect some with `fp-adapter collect`)")
+    paths = list_episodes(demo_dir, required=True)
     if s.targets not in TARGETS:
         raise ValueError(f"targets must be one of {TARGETS}, got {s.targets!r}")
     if s.targets == "commanded":

@@ -22,12 +22,11 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import shutil
-import tempfile
 from collections.abc import Callable
 from pathlib import Path
 
+from fp_adapter.atomic_io import atomic_directory
 from fp_adapter.global_policy import Candidate
 from fp_adapter.run_spec import (  # noqa: F401 - the names this module has always exported
     LOCAL_THREADS,
@@ -156,10 +155,7 @@ def save_plugin_package(src: Path, dest: Path, module, cand: Candidate) -> Path:
     target = f"{package}.policy" if hook_based else package
     fmt = {"dist": dist, "version": version, "name": cand.name, "entry": ident, "target": target,
            "package": package, "src": src, "attr": cand.name, "dest": dest}
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{dest.name}.", dir=dest.parent))
-    try:
-        os.chmod(tmp, 0o755)
+    with atomic_directory(dest) as tmp:
         pkg = tmp / package
         pkg.mkdir()
         shutil.copyfile(src, pkg / "policy.py")
@@ -170,10 +166,4 @@ def save_plugin_package(src: Path, dest: Path, module, cand: Candidate) -> Path:
         (tmp / "fp_adapter_plugin.json").write_text(json.dumps(
             {"policy": cand.name, "entry_point": ident, "target": target, "source": str(src)},
             indent=1) + "\n")
-        if dest.exists():
-            dest.rmdir()
-        os.replace(tmp, dest)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return dest

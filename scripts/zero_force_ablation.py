@@ -40,7 +40,7 @@ def main(argv: list[str] | None = None) -> int:
         load_global_checkpoint,
         zero_force_ablation,
     )
-    from fp_adapter.local_checkpoint import atomic_write
+    from fp_adapter.atomic_io import atomic_write
 
     try:
         if args.episodes < 1:

@@ -17,10 +17,11 @@ from pathlib import Path
 import numpy as np
 from numba import njit
 
+from fp_adapter.camera import CameraImage
 from fp_adapter.spatial import cross3, pose7_from
 from sims.robot import HOME_Q, PROBE, TOOL_LINK, ToolSpec, build_robot_urdf, joint_limits
 
-__all__ = ["Backend", "ObjectSpec", "CameraSpec", "CameraFrame", "RobotState", "BackendConfig",
+__all__ = ["Backend", "ObjectSpec", "CameraSpec", "RobotState", "BackendConfig",
            "ft_to_tcp_wrench", "GRAVITY", "ROBOT_LINKS"]
 
 GRAVITY = np.array([0.0, 0.0, -9.81])  # m/s^2, world frame
@@ -99,21 +100,6 @@ class CameraSpec:
         """3x3 pinhole matrix K in pixels."""
         fy = 0.5 * self.height / math.tan(math.radians(self.fov_deg) * 0.5)
         return np.array([[fy, 0.0, 0.5 * self.width], [0.0, fy, 0.5 * self.height], [0, 0, 1.0]])
-
-
-@dataclass
-class CameraFrame:
-    """One rendered image: ``rgb`` uint8 HxWx3, ``depth`` float32 HxW metres (or None), the time
-    ``t`` (s), intrinsics ``K``, camera pose ``[x, y, z, qw, qx, qy, qz]`` in the world, and
-    ``renderer`` naming the path that produced it (reported in observation metadata)."""
-
-    camera: str
-    t: float
-    rgb: np.ndarray
-    depth: np.ndarray | None
-    K: np.ndarray
-    pose: np.ndarray
-    renderer: str
 
 
 @dataclass
@@ -270,7 +256,7 @@ class Backend(ABC):
         """Centre of mass (m, world) of robot link ``link`` now (ground truth, from the engine)."""
 
     @abstractmethod
-    def render(self, camera: str) -> CameraFrame:
+    def render(self, camera: str) -> CameraImage:
         """Render one registered camera now."""
 
     def close(self) -> None:  # noqa: B027 - optional hook, nothing to release by default

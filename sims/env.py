@@ -364,7 +364,7 @@ class TaskEnv:
         self._stage_seen = now
 
     def latest_image(self, camera: str):
-        """The latest rendered frame of ``camera`` (a ``CameraFrame``), or None before its first
+        """The latest rendered frame of ``camera`` (a ``CameraImage``), or None before its first
         render or for a camera this env does not render."""
         return self._images.get(camera)
 

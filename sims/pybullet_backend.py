@@ -26,13 +26,13 @@ import numpy as np
 import pybullet as pb
 from numba import njit
 
+from fp_adapter.camera import CameraImage
 from fp_adapter.spatial import cross3, quat_from_xyzw, quat_to_matrix, quat_to_xyzw
 from sims.base import (
     GRAVITY,
     ROBOT_LINKS,
     Backend,
     BackendConfig,
-    CameraFrame,
     ObjectSpec,
     RobotState,
 )
@@ -224,7 +224,7 @@ class PyBulletBackend(Backend):
         ls = pb.getLinkState(self.robot, i, computeForwardKinematics=1, physicsClientId=self.client)
         return np.array(ls[0])  # linkWorldPosition: the link's centre of mass
 
-    def render(self, camera: str) -> CameraFrame:
+    def render(self, camera: str) -> CameraImage:
         spec = self.cameras[camera]
         ls = pb.getLinkState(self.robot, self._ft, computeForwardKinematics=1,
                              physicsClientId=self.client)

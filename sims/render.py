@@ -12,8 +12,9 @@ import math
 
 import numpy as np
 
+from fp_adapter.camera import CameraImage
 from fp_adapter.spatial import matrix_to_quat, pose7_split, quat_to_xyzw
-from sims.base import CameraFrame, CameraSpec, ObjectSpec
+from sims.base import CameraSpec, ObjectSpec
 from sims.robot import ARM_JOINTS, ToolSpec, build_robot_urdf
 
 __all__ = ["camera_pose", "render_pybullet", "MirrorRenderer", "add_pybullet_visual"]
@@ -48,7 +49,7 @@ def _gl_matrices(spec: CameraSpec, p: np.ndarray, R: np.ndarray) -> tuple[list, 
 
 
 def render_pybullet(client: int, spec: CameraSpec, p: np.ndarray, R: np.ndarray,
-                    t: float, renderer_name: str = "pybullet-tiny") -> CameraFrame:
+                    t: float, renderer_name: str = "pybullet-tiny") -> CameraImage:
     """Render ``spec`` from world pose ``(p, R)`` (OpenCV axes) in a PyBullet client."""
     import pybullet as pb
 
@@ -62,7 +63,7 @@ def render_pybullet(client: int, spec: CameraSpec, p: np.ndarray, R: np.ndarray,
         z = np.asarray(zbuf, dtype=np.float64).reshape(spec.height, spec.width)
         n, f = spec.near, spec.far
         depth = (f * n / (f - (f - n) * z)).astype(np.float32)
-    return CameraFrame(spec.name, t, rgb, depth, spec.intrinsics(),
+    return CameraImage(spec.name, t, rgb, depth, spec.intrinsics(),
                        np.concatenate([p, matrix_to_quat(R)]), renderer_name)
 
 
@@ -116,7 +117,7 @@ class MirrorRenderer:
         self.bodies[spec.name] = add_pybullet_visual(self.client, spec, collision=False)
 
     def render(self, spec: CameraSpec, q: np.ndarray, object_poses: dict[str, np.ndarray],
-               cam_p: np.ndarray, cam_R: np.ndarray, t: float) -> CameraFrame:
+               cam_p: np.ndarray, cam_R: np.ndarray, t: float) -> CameraImage:
         """Pose the mirror (arm joints ``q``, objects ``name -> pose7``) and render ``spec``."""
         pb = self._pb
         for j, qj in zip(self._arm, q, strict=True):

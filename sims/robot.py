@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from fp_adapter.atomic_io import atomic_write
 from fp_adapter.spatial import rotvec_to_matrix
 
 __all__ = ["ToolSpec", "Shape", "PROBE", "PUSHER", "PLUG", "SCRAPER", "TOOLS", "ARM_JOINTS",
@@ -230,9 +231,7 @@ def build_robot_urdf(tool: ToolSpec = PROBE, visuals: str = "mesh") -> Path:
     digest = hashlib.sha1(text.encode()).hexdigest()[:12]
     out = _cache_dir() / f"panda_{tool.name}_{visuals}_{digest}.urdf"
     if not out.exists():
-        tmp = out.with_suffix(f".tmp{os.getpid()}")
-        tmp.write_text('<?xml version="1.0"?>\n' + text)
-        os.replace(tmp, out)
+        atomic_write(out, ('<?xml version="1.0"?>\n' + text).encode())
     return out
 
 

@@ -103,13 +103,13 @@ import warnings
 
 import numpy as np
 
+from fp_adapter.camera import CameraImage
 from fp_adapter.spatial import cross3, frame_with_z, matrix_to_quat, pose7_split, quat_to_matrix
 from sims.base import (
     GRAVITY,
     ROBOT_LINKS,
     Backend,
     BackendConfig,
-    CameraFrame,
     ObjectSpec,
     RobotState,
     ft_to_tcp_wrench,
@@ -588,7 +588,7 @@ class SapienBackend(Backend):
         return p + R @ np.asarray(lk.cmass_local_pose.p, dtype=float)
 
     # -- rendering -----------------------------------------------------------------------------
-    def render(self, camera: str) -> CameraFrame:
+    def render(self, camera: str) -> CameraImage:
         spec = self.cameras[camera]
         cam_p, cam_R = camera_pose(spec, self.tool, *self._flange())
         if self._render_system is not None:
@@ -601,7 +601,7 @@ class SapienBackend(Backend):
         poses = {name: self.object_pose(name) for name in self.objects}
         return self._mirror.render(spec, q, poses, cam_p, cam_R, self.t)
 
-    def _render_sapien(self, spec, cam_p: np.ndarray, cam_R: np.ndarray) -> CameraFrame:
+    def _render_sapien(self, spec, cam_p: np.ndarray, cam_R: np.ndarray) -> CameraImage:
         sapien = self._sapien
         cam = self._sapien_cams.get(spec.name)
         if cam is None:
@@ -617,7 +617,7 @@ class SapienBackend(Backend):
         depth = None
         if spec.depth:
             depth = (-np.asarray(cam.get_picture("Position"))[..., 2]).astype(np.float32)
-        return CameraFrame(spec.name, self.t, rgb, depth, spec.intrinsics(),
+        return CameraImage(spec.name, self.t, rgb, depth, spec.intrinsics(),
                            np.concatenate([cam_p, matrix_to_quat(cam_R)]), "sapien")
 
     def close(self) -> None:

@@ -14,12 +14,16 @@ from fp_adapter.action_chunk import (
     matrices_to_quats,
     matrices_to_rotvecs,
     pose_derivatives,
-    quats_to_matrices,
     resample_to_grid,
     rotvecs_to_matrices,
     validate_chunk,
 )
-from fp_adapter.spatial import axis_angle_to_matrix, matrix_to_quat, matrix_to_rotvec
+from fp_adapter.spatial import (
+    axis_angle_to_matrix,
+    matrix_to_quat,
+    matrix_to_rotvec,
+    unit_quats_to_matrices,
+)
 
 DOWN = np.diag([1.0, -1.0, -1.0])
 
@@ -107,7 +111,7 @@ def test_resampling_is_exact_for_constant_velocity_and_on_the_grid():
                        atol=1e-12)
     for si, q in zip(s, g.poses[:, 3:], strict=True):
         R = axis_angle_to_matrix([0, 0, 1], 0.3 * si) @ DOWN
-        assert np.linalg.norm(matrix_to_rotvec(quats_to_matrices(q[None])[0] @ R.T)) < 1e-9
+        assert np.linalg.norm(matrix_to_rotvec(unit_quats_to_matrices(q[None])[0] @ R.T)) < 1e-9
     assert np.allclose(g.gripper, np.interp(g.t, ch.t, ch.gripper))
 
 
@@ -131,7 +135,7 @@ def test_large_turns_fall_back_to_slerp():
     for i, a in enumerate(ang):
         poses[i, 3:] = matrix_to_quat(axis_angle_to_matrix([0, 1, 0], a))
     g = resample_to_grid(validate_chunk(ActionChunk(t=t, poses=poses, t_obs=0.0)), 0.02)
-    R = quats_to_matrices(g.poses[:, 3:])
+    R = unit_quats_to_matrices(g.poses[:, 3:])
     got = [np.linalg.norm(matrix_to_rotvec(Ri)) for Ri in R]
     assert np.allclose(got, np.interp(g.t, t, ang), atol=1e-9)
 
@@ -145,7 +149,7 @@ def test_batched_rotation_helpers_agree_with_spatial():
     R = rotvecs_to_matrices(rv)
     assert np.allclose(matrices_to_rotvecs(R), [matrix_to_rotvec(Ri) for Ri in R], atol=1e-9)
     q = matrices_to_quats(R)
-    assert np.allclose(quats_to_matrices(q), R, atol=1e-12)
+    assert np.allclose(unit_quats_to_matrices(q), R, atol=1e-12)
 
 
 def test_pose_derivatives_of_known_motions():

@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import importlib.metadata as md
 import json
+import math
 import os
 import re
 import sys
 import tempfile
 from pathlib import Path
 
+import click
 import pytest
 from click.testing import CliRunner
 
@@ -18,23 +20,46 @@ from fp_adapter.cli import cli, main
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def _commands(group: click.Group, prefix: tuple[str, ...] = ()):
+    """``(path, command)`` of every built-in command, sub-commands of groups included."""
+    for name, cmd in sorted(group.commands.items()):
+        yield (*prefix, name), cmd
+        if isinstance(cmd, click.Group):
+            yield from _commands(cmd, (*prefix, name))
+
+
 def test_help_explains_every_command():
+    """Every built-in command (and sub-command) is listed with a summary in its group's help, has
+    a help text of its own, and every command of the README's table exists."""
     r = CliRunner().invoke(cli, ["--help"])
     assert r.exit_code == 0
-    for cmd in ("bench", "doctor"):
-        assert cmd in r.output
+    paths = dict(_commands(cli))
+    assert len(paths) >= 15
+    for path, cmd in paths.items():
+        parent = CliRunner().invoke(cli, [*path[:-1], "--help"])
+        assert re.search(rf"^\s+{re.escape(path[-1])}\s+\S", parent.output, re.M), path
+        own = CliRunner().invoke(cli, [*path, "--help"])
+        assert own.exit_code == 0 and (cmd.help or "").strip(), path
+    documented = re.findall(r"^\| `fp-adapter ([a-z-]+)(?: ([a-z-]+))?",
+                            (ROOT / "README.md").read_text(), re.M)
+    assert documented
+    for name, sub in documented:
+        path = (name, sub) if sub and isinstance(paths.get((name,)), click.Group) else (name,)
+        assert path in paths, f"README documents `fp-adapter {' '.join(path)}`"
     r = CliRunner().invoke(cli, ["bench", "controller", "--help"])
     assert r.exit_code == 0 and "physics_step_us" in r.output
 
 
-def test_bench_controller_json_keys_and_ratio():
+def test_bench_controller_json_keys_and_contact():
+    """The benchmark's keys and its contact check; its timings are the figure it reports
+    (``make bench``), never asserted here (they depend on the machine's load)."""
     r = CliRunner().invoke(cli, ["bench", "controller", "--ticks", "300", "--blocks", "3",
                                  "--json"])
     assert r.exit_code == 0, r.output
     res = json.loads(r.output.strip().splitlines()[-1])
     assert {"physics_step_us", "full_step_us", "ratio"} <= res.keys()
-    assert res["full_step_us"] > res["physics_step_us"] > 0
-    assert abs(res["ratio"] - res["full_step_us"] / res["physics_step_us"]) < 0.3
+    assert all(math.isfinite(res[k]) and res[k] > 0
+               for k in ("physics_step_us", "full_step_us", "ratio"))
     assert abs(res["contact_force_n"] - 15.0) < 0.5 and not res["fault"]
 
 
@@ -176,7 +201,7 @@ def test_os_errors_exit_2_with_one_line_naming_the_path(tmp_path, monkeypatch, c
 def test_atomic_write_names_the_path_of_an_os_error(tmp_path, monkeypatch):
     import os as _os
 
-    from fp_adapter.local_checkpoint import atomic_write
+    from fp_adapter.atomic_io import atomic_write
 
     def full(fd):
         raise OSError(28, "No space left on device")

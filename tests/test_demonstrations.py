@@ -16,6 +16,7 @@ import h5py
 import numpy as np
 import pytest
 
+from fp_adapter import atomic_io as aio
 from fp_adapter import demonstrations as dm
 from fp_adapter.hybrid_controller import MotionForceCommand
 from fp_adapter.spatial import axis_angle_to_matrix, frame_with_z, matrix_to_quat
@@ -599,7 +600,7 @@ def test_labels_crash_before_rename_keeps_old_file(episode, tmp_path, monkeypatc
     def fail(tmp, final):
         raise OSError("power cut")
 
-    monkeypatch.setattr(dm, "_commit", fail)
+    monkeypatch.setattr(aio, "commit_replace", fail)
     with pytest.raises(OSError, match="power cut"):
         dm.write_labels(path, "adaptive", _labels(fz=-20.0), PROV)
     assert _sha(path) == digest and dm.list_temp_files(tmp_path) == []

@@ -12,12 +12,12 @@ import numpy as np
 import pytest
 import torch
 
-from fp_adapter.cli import METHODS as CLI_METHODS
-from fp_adapter.cli import main
+from fp_adapter.cli import cli, main
 from fp_adapter.local_checkpoint import save_checkpoint
 from fp_adapter.local_dataset import DerivedPhi
 from fp_adapter.local_policy import LocalPolicyConfig, LocalPolicyNet
-from fp_adapter.rollout import METHODS, RolloutConfig, run_trial, scheduler_config
+from fp_adapter.methods import FRAME_METHODS, RUN_METHODS
+from fp_adapter.rollout import RolloutConfig, run_trial, scheduler_config
 
 TINY = LocalPolicyConfig(image_size=16, widths=(4, 8, 8, 8), embed_dim=16, history=8, horizon=4,
                          gru_hidden=16, head_hidden=(16, 8), mip_hidden=32,
@@ -44,7 +44,11 @@ def _eval(args: list[str], capsys) -> tuple[int, dict | str]:
 
 
 def test_methods_and_their_execution_layers():
-    assert CLI_METHODS == METHODS == ("global", "global+scheduler", "force-policy")
+    assert RUN_METHODS == ("global", "global+scheduler", "force-policy")
+    for command, names in (("eval", RUN_METHODS), ("wrap", RUN_METHODS), ("label", FRAME_METHODS),
+                           ("plot-frames", FRAME_METHODS)):
+        opt = next(p for p in cli.commands[command].params if p.name == "method")
+        assert tuple(opt.type.choices) == names, command  # the CLI's choices are the one list
     seq = scheduler_config("global")
     assert (seq.mode, seq.interpolation) == ("sequential", "linear")
     for m in ("global+scheduler", "force-policy"):
@@ -107,8 +111,9 @@ def test_demos_band_gives_in_band_fractions(tmp_path, capsys):
     assert code == 0, res
     lo, hi = res["force_band_n"]
     assert 0 < lo < hi < 60
-    f = res["per_trial"][0]["in_band_fraction"]
-    assert f is None or 0.0 <= f <= 1.0
+    trial = res["per_trial"][0]
+    assert trial["stages"]["push"] == 1.0  # the pusher was in contact: the fraction is defined
+    assert trial["in_band_fraction"] is not None and 0.0 < trial["in_band_fraction"] <= 1.0
 
 
 def test_router_and_gate_are_recorded_and_named(tiny_ckpt, tmp_path, capsys):

@@ -21,7 +21,8 @@ def test_flip_example_runs_the_whole_stack(tmp_path):
     res = json.loads(r.stdout.strip().splitlines()[-1])
     assert res["method"] == "force-policy" and res["policy"] == "vision-global"
     assert res["local_phi"] == "vision-global" and res["trials"] == 1
-    assert set(res["stages"]) == {"push", "flip"} and res["stages"]["push"] == 1.0
+    # held-out seed 20000, latencies injected on the simulated clock: the same on every machine
+    assert res["stages"] == {"push": 1.0, "flip": 1.0} and res["final"] == 1.0
     assert 0.0 < res["local_authority_fraction"] < 1.0
     assert res["faults"] == 0 and res["max_contact_force_n"] < 75.0  # 1.5 x the 50 N limit
     assert Path(res["files"]["plot"]).stat().st_size > 1000

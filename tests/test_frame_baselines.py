@@ -8,11 +8,10 @@ import numpy as np
 import pytest
 
 from fp_adapter.frame_baselines import (
-    METHODS,
+    FRAME_RECOVERY,
     FrameParams,
     PatchSignals,
     _chordal_mean,
-    quat_wxyz_to_matrix,
     recover_frames,
     super_fibonacci_quaternions,
 )
@@ -24,11 +23,12 @@ from fp_adapter.interaction_frame import (
     STRUCTURAL,
     axis_angle_deg,
 )
-from fp_adapter.spatial import quat_to_matrix
+from fp_adapter.methods import FRAME_METHODS
+from fp_adapter.spatial import quat_to_matrix, quats_to_matrices
 
 
 def random_rotation(rng: np.random.Generator) -> np.ndarray:
-    return quat_wxyz_to_matrix(rng.normal(size=(1, 4)))[0]
+    return quats_to_matrices(rng.normal(size=(1, 4)))[0]
 
 
 def signals(f_samples, v_samples, R_tcp, source=STRUCTURAL) -> PatchSignals:
@@ -52,7 +52,8 @@ def geometry():
 
 
 def test_methods_share_one_signature_and_are_the_papers_five():
-    assert list(METHODS) == ["adaptive", "wrench", "twist", "power", "analytic"]
+    assert tuple(FRAME_RECOVERY) == FRAME_METHODS == ("adaptive", "wrench", "twist", "power",
+                                                      "analytic")
     with pytest.raises(ValueError, match="unknown frame-recovery method"):
         recover_frames("vlm", signals(np.ones((1, 1, 3)), np.ones((1, 1, 3)), np.eye(3)))
 
@@ -118,7 +119,7 @@ def test_chordal_mean_of_equal_rotations_is_that_rotation_and_weights_pull():
     R = random_rotation(rng)
     same = np.broadcast_to(R, (1, 3, 3, 3)).copy()
     assert np.allclose(_chordal_mean(same, np.array([[1.0, 2.0, 0.5]])), R)
-    Rz = quat_wxyz_to_matrix(np.array([[math.cos(0.25), 0, 0, math.sin(0.25)]]))[0]  # 30 deg
+    Rz = quats_to_matrices(np.array([[math.cos(0.25), 0, 0, math.sin(0.25)]]))[0]  # 30 deg
     pair = np.stack([np.eye(3), Rz])[None]
     mid = _chordal_mean(pair, np.array([[1.0, 1.0]]))[0]
     assert math.degrees(math.acos((np.trace(mid) - 1) / 2)) == pytest.approx(14.3239, abs=1e-3)
@@ -126,14 +127,14 @@ def test_chordal_mean_of_equal_rotations_is_that_rotation_and_weights_pull():
     assert np.trace(heavy @ Rz.T) > np.trace(mid @ Rz.T)  # closer to the heavier one
 
 
-@pytest.mark.parametrize("method", list(METHODS))
+@pytest.mark.parametrize("method", FRAME_METHODS)
 def test_zero_signals_give_the_tcp_frame_for_every_method(method, geometry):
     *_, R_tcp, _ = geometry
     est = recover_frames(method, signals(np.zeros((1, 5, 3)), np.zeros((1, 5, 3)), R_tcp))
     assert np.allclose(est.R[0], R_tcp, atol=1e-9) and est.construction[0] == REFERENCE_ONLY
 
 
-@pytest.mark.parametrize("method", list(METHODS))
+@pytest.mark.parametrize("method", FRAME_METHODS)
 def test_rotating_the_scene_rotates_every_methods_frame(method):
     """Equivariance; exact for the closed-form methods, within the grid search's tolerance
     (well-determined patches: motion spanning the plane, friction, compliant sink) for power."""
@@ -172,7 +173,7 @@ def test_super_fibonacci_grid_and_quaternion_conversion():
     q = super_fibonacci_quaternions(500)
     assert q.shape == (500, 4) and np.allclose(np.linalg.norm(q, axis=1), 1.0)
     assert len(np.unique(np.round(q, 9), axis=0)) == 500
-    R = quat_wxyz_to_matrix(q[:20])
+    R = quats_to_matrices(q[:20])
     for qi, Ri in zip(q[:20], R, strict=True):
         assert np.allclose(Ri, quat_to_matrix(qi))
     # near-uniform on S^3: w has density (2 / pi) sqrt(1 - w^2), so E|w| = 4 / (3 pi)

@@ -261,12 +261,24 @@ def test_discovery_in_a_module_and_selection():
         select_candidate([], None, "user_mod.py")
 
 
-def test_validate_policy_accepts_a_good_policy_and_reports_its_chunk():
-    ad = CallableAdapter(lambda obs: {"poses": _line(10, 0.002), "dt": 0.1, "phi": np.zeros(16)},
-                         "object 'policy'")
-    rep = validate_policy(ad, _obs(), "x.py", deadline_s=1.0)
-    assert rep == {"waypoints": 10, "horizon_s": 0.9, "inference_s": rep["inference_s"],
+def test_validate_policy_accepts_a_good_policy_and_reports_its_chunk(monkeypatch):
+    import fp_adapter.global_policy as gp
+
+    clock = types.SimpleNamespace(now=100.0)  # a fake perf_counter the policy advances
+    monkeypatch.setattr(gp, "time", types.SimpleNamespace(perf_counter=lambda: clock.now))
+
+    def policy(obs, took=0.25):
+        clock.now += took
+        return {"poses": _line(10, 0.002), "dt": 0.1, "phi": np.zeros(16)}
+
+    rep = validate_policy(CallableAdapter(policy, "object 'policy'"), _obs(), "x.py",
+                          deadline_s=1.0)
+    assert rep == {"waypoints": 10, "horizon_s": 0.9, "inference_s": 0.25,
                    "phi_dim": 16, "phi_derived": False}
+    slow = CallableAdapter(lambda obs: policy(obs, took=1.5), "object 'policy'")
+    with pytest.raises(PluginError, match="first inference took 1.50 s, more than the "
+                                          "validation deadline of 1.00 s"):
+        validate_policy(slow, _obs(), "x.py", deadline_s=1.0)
 
 
 def test_validate_policy_rejects_a_chunk_from_the_future_and_a_2d_phi():

@@ -25,10 +25,9 @@ from fp_adapter.interaction_frame import (
     project_out,
     recover_interaction_frame,
     relative_to_tcp,
-    rot6d,
     task_intent,
 )
-from fp_adapter.spatial import axis_angle_to_matrix
+from fp_adapter.spatial import axis_angle_to_matrix, matrices_to_rot6d
 
 RNG = np.random.default_rng(7)
 
@@ -259,7 +258,7 @@ def test_relative_to_tcp_and_rot6d():
     Rt = np.stack([random_rotation(rng) for _ in range(5)])
     rel = relative_to_tcp(Rw, Rt)
     assert np.allclose(np.einsum("nij,njk->nik", Rt, rel), Rw)
-    r6 = rot6d(Rw)
+    r6 = matrices_to_rot6d(Rw)
     assert r6.shape == (5, 6)
     assert np.allclose(r6[:, :3], Rw[:, :, 0]) and np.allclose(r6[:, 3:], Rw[:, :, 1])
 

@@ -15,8 +15,6 @@ import pytest
 
 from fp_adapter import hookspecs, power_source
 from fp_adapter.demonstrations import load_episode, load_labels
-from fp_adapter.frame_baselines import METHODS, quat_wxyz_to_matrix
-from fp_adapter.interaction_frame import rot6d
 from fp_adapter.labelling import (
     LabelParams,
     _window,
@@ -28,7 +26,9 @@ from fp_adapter.labelling import (
     phases_at,
     plot_frames,
 )
+from fp_adapter.methods import FRAME_METHODS
 from fp_adapter.power_source import FALLBACK_SOURCE, classify_phases
+from fp_adapter.spatial import matrices_to_rot6d, quats_to_matrices
 from fp_adapter.task_modes import TABLE_I
 
 
@@ -172,9 +172,10 @@ def test_labels_round_trip_with_table_one_and_provenance(demos):
         R, Rw = a["R"], a["R_world"]
         assert np.allclose(np.einsum("nji,njk->nik", R, R), np.eye(3), atol=1e-9)
         i = np.abs(ep.state.t[None, :] - a["t"][:, None]).argmin(axis=1)  # patch centres
-        R_tcp = quat_wxyz_to_matrix(ep.state.tcp_pose[i, 3:])
+        R_tcp = quats_to_matrices(ep.state.tcp_pose[i, 3:])
         assert np.allclose(np.einsum("nij,njk->nik", R_tcp, R), Rw, atol=1e-9)
-        assert np.allclose(a["rot6d"], rot6d(R)) and np.allclose(a["rot6d_world"], rot6d(Rw))
+        assert np.allclose(a["rot6d"], matrices_to_rot6d(R))
+        assert np.allclose(a["rot6d_world"], matrices_to_rot6d(Rw))
         assert np.allclose(a["origin"], ep.state.tcp_pose[i, :3])
         # control structure: Table I per mode, reference force = IF-aligned force on z
         modes = np.char.decode(a["mode"])
@@ -204,7 +205,7 @@ def test_evaluation_reports_every_method_overall_and_per_phase(demos):
     res = evaluate_dir(demos)
     json.loads(dumps(res))  # JSON-ready
     assert res["episodes"] == 2 and res["contact_patches"] > 50
-    assert set(res["methods"]) == set(METHODS)
+    assert set(res["methods"]) == set(FRAME_METHODS)
     for m in res["methods"].values():
         assert 0.0 <= m["median_deg"] <= 180.0 and 0.0 <= m["failure_rate"] <= 1.0
         assert {"push-and-flip/push", "push-and-flip/flip"} <= set(m["phases"])

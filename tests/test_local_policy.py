@@ -38,7 +38,6 @@ from fp_adapter.local_dataset import (
     hold_index,
     load_dataset,
     proprio_features,
-    rot6d,
     split_episodes,
 )
 from fp_adapter.local_inference import LocalForcePolicy, fold_batchnorm
@@ -50,7 +49,13 @@ from fp_adapter.local_policy import (
     rot6d_to_matrix,
 )
 from fp_adapter.scheduler import LocalAction, Observation
-from fp_adapter.spatial import axis_angle_to_matrix, frame_with_z, matrix_to_quat, quat_to_matrix
+from fp_adapter.spatial import (
+    axis_angle_to_matrix,
+    frame_with_z,
+    matrices_to_rot6d,
+    matrix_to_quat,
+    quat_to_matrix,
+)
 from fp_adapter.training import TrainConfig, evaluate, train
 
 TINY = LocalPolicyConfig(image_size=16, widths=(4, 8, 8, 8), embed_dim=16, history=8, horizon=4,
@@ -105,7 +110,7 @@ def write_labelled_episode(path: Path, seed: int = 0, duration: float = 1.6) -> 
     wref = np.full((len(t), 6), np.nan)
     wref[contact, 2] = [_force(tt, seed) for tt in t[contact]]
     dm.write_labels(path, "synthetic", {
-        "t": t, "R": R, "rot6d": rot6d(R), "mask": mask, "wrench_ref": wref,
+        "t": t, "R": R, "rot6d": matrices_to_rot6d(R), "mask": mask, "wrench_ref": wref,
         "mode": np.where(contact, "surface", "free"),
         "power_source": np.where(contact, "dissipative", "none")}, {"frame": "world"})
     return path

@@ -38,8 +38,11 @@ def test_cli_json_output_and_plot(tmp_path):
                           "--json", "--plot", str(png)], capture_output=True, text=True,
                          check=True, timeout=300)
     res = json.loads(out.stdout.strip().splitlines()[-1])
-    for key in ("force_rms_n", "force_max_err_n", "position_rms_mm", "rtf"):
-        assert key in res
+    assert (res["backend"], res["tilt_deg"]) == ("pybullet", 0.0)  # the defaults
+    assert res["force_rms_n"] <= 0.5 and res["position_rms_mm"] <= 2.0, res
+    assert res["force_max_err_n"] >= res["force_rms_n"] > 0.0
+    assert res["faults"] == 0 and abs(res["slide_distance_mm"] - 100.0) < 3.0
+    assert res["rtf"] > 0.0  # a timing figure: reported, never compared with a goal here
     assert png.stat().st_size > 10_000
 
 

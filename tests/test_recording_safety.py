@@ -20,6 +20,7 @@ import h5py
 import numpy as np
 import pytest
 
+from fp_adapter import atomic_io as aio
 from fp_adapter import demonstrations as dm
 from fp_adapter import recording_safety as rs
 from fp_adapter.cli import main as cli_main
@@ -172,7 +173,7 @@ def test_collect_resolves_the_alias_and_fills_a_gap_with_the_index_seed(tmp_path
     monkeypatch.setattr(sc, "collect_episode", fake_episode)
     for i in (0, 2):
         write_synthetic(tmp_path / dm.episode_filename(i), seed=i)
-    stale = tmp_path / f".{dm.episode_filename(1)}.{_dead_pid()}-{dm.HOST_TAG}-0123456789ab.tmp"
+    stale = tmp_path / f".{dm.episode_filename(1)}.{_dead_pid()}-{aio.HOST_TAG}-0123456789ab.tmp"
     stale.write_bytes(b"x")
     res = sc.collect("flip", "pybullet", 2, tmp_path, image_size=16, progress=False)
     assert [(r["index"], r["seed"]) for r in res] == [(1, 1), (3, 3)]
@@ -200,9 +201,9 @@ def test_only_stale_temp_files_and_claims_are_removed(tmp_path):
     dead, live = _dead_pid(), os.getpid()
     name = dm.episode_filename(0)
     files = {
-        "dead writer": f".{name}.{dead}-{dm.HOST_TAG}-0123456789ab.tmp",
-        "live writer": f".{name}.{live}-{dm.HOST_TAG}-0123456789ac.tmp",
-        "old, live": f".{name}.{live}-{dm.HOST_TAG}-0123456789ad.tmp",
+        "dead writer": f".{name}.{dead}-{aio.HOST_TAG}-0123456789ab.tmp",
+        "live writer": f".{name}.{live}-{aio.HOST_TAG}-0123456789ac.tmp",
+        "old, live": f".{name}.{live}-{aio.HOST_TAG}-0123456789ad.tmp",
         "other host": f".{name}.{dead}-ffffffff-0123456789ae.tmp",
         "v1 name, young": f".{name}.0123456789af.tmp",
         "v1 name, old": f".{name}.0123456789b0.tmp",
@@ -214,10 +215,10 @@ def test_only_stale_temp_files_and_claims_are_removed(tmp_path):
         os.utime(tmp_path / files[key], (two_hours_ago, two_hours_ago))
     claims = {"dead": dm.claim_path(tmp_path / dm.episode_filename(1)),
               "live": dm.claim_path(tmp_path / dm.episode_filename(2))}
-    claims["dead"].write_text(json.dumps({"pid": dead, "host": dm.HOST_TAG}))
-    claims["live"].write_text(json.dumps({"pid": live, "host": dm.HOST_TAG}))
-    assert dm.temp_owner(tmp_path / files["dead writer"]) == (dead, dm.HOST_TAG)
-    assert dm.temp_owner(tmp_path / files["v1 name, young"]) is None
+    claims["dead"].write_text(json.dumps({"pid": dead, "host": aio.HOST_TAG}))
+    claims["live"].write_text(json.dumps({"pid": live, "host": aio.HOST_TAG}))
+    assert aio.temp_owner(tmp_path / files["dead writer"]) == (dead, aio.HOST_TAG)
+    assert aio.temp_owner(tmp_path / files["v1 name, young"]) is None
 
     removed = rs.clean_stale(tmp_path)
     want = sorted([files["dead writer"], files["old, live"], files["v1 name, old"],
@@ -232,7 +233,7 @@ def test_only_stale_temp_files_and_claims_are_removed(tmp_path):
 
 def test_inspect_clean_removes_stale_files(tmp_path, capsys):
     write_synthetic(tmp_path / dm.episode_filename(0), seed=0)
-    stale = tmp_path / f".{dm.episode_filename(1)}.{_dead_pid()}-{dm.HOST_TAG}-0123456789ab.tmp"
+    stale = tmp_path / f".{dm.episode_filename(1)}.{_dead_pid()}-{aio.HOST_TAG}-0123456789ab.tmp"
     stale.write_bytes(b"x")
     assert main(["inspect", str(tmp_path), "--clean", "--json"]) == 0
     rep = json.loads(capsys.readouterr().out)

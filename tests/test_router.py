@@ -61,8 +61,9 @@ def test_missing_or_invalid_masks_release_after_the_release_time():
     assert r.authority == LOCAL
     decs = run(r, [None] * 10 + [np.full(6, np.nan)] * 10, t0=DT)
     auth = [d.authority for d in decs]
-    assert auth.index(GLOBAL) * DT == pytest.approx(0.3 - DT, abs=1e-9) or \
-        auth.index(GLOBAL) * DT == pytest.approx(0.3, abs=1e-9)
+    # The first missing mask comes at t = DT; authority goes back exactly release_s later.
+    assert auth.index(GLOBAL) == 15 and decs[15].t == pytest.approx(DT + 0.3, abs=1e-9)
+    assert set(auth[:15]) == {LOCAL} and set(auth[15:]) == {GLOBAL}
     assert r.update(1.0, np.ones(3)).authority == GLOBAL  # malformed: counts as zero
 
 

@@ -402,10 +402,17 @@ def test_a_chunk_beyond_the_limits_is_retimed_not_clipped():
 
 
 def test_threaded_faults_are_counted_and_execution_goes_on():
+    """Real threads on the scheduler's clock (1 ms of episode time per tick), no wall-clock
+    assertion: the second call raises, the third returns only once the loop has run 0.4 s of
+    scheduler time past its launch (deadline 0.25 s), every other call returns before the loop's
+    next tick (the loop waits for it, so that a slow test machine cannot make it late)."""
+    import threading
+
     class Flaky:
         def __init__(self):
             self.inner = InconsistentChunkPolicy(seed=0)
             self.calls = 0
+            self.gate = threading.Event()
 
         def reset(self):
             self.inner.reset()
@@ -416,19 +423,31 @@ def test_threaded_faults_are_counted_and_execution_goes_on():
             if self.calls == 2:
                 raise ValueError("injected")
             if self.calls == 3:
-                time.sleep(0.35)  # beyond the 0.25 s deadline below
-            else:
-                time.sleep(0.02)
+                self.gate.wait(10.0)
             return self.inner(obs)
 
-    sched = Scheduler(Flaky(), config=SchedulerConfig(global_deadline_s=0.25, retry_s=0.02))
+    policy = Flaky()
+    sched = Scheduler(policy, config=SchedulerConfig(global_deadline_s=0.25, retry_s=0.02))
     robot = Kinematic(start_pose())
-    t0 = time.perf_counter()
     with ThreadedRunner(sched):
-        while (t := time.perf_counter() - t0) < 1.2:
+        for k in range(1200):
+            t = k * 1e-3
             robot.apply(sched.tick(t, robot.pose, robot.twist, robot.wrench).command)
-            time.sleep(1e-3)
+            req = sched._inflight["global"]
+            if req is None:
+                continue
+            if req.rid == 3:  # the slow call: held, while the loop runs on
+                if t - req.t_launch >= 0.4:
+                    policy.gate.set()
+                continue
+            for _ in range(100_000):  # any other call: returns before the next tick
+                if sched._inflight["global"] is not req:
+                    break
+                time.sleep(1e-4)
+            else:
+                pytest.fail(f"inference {req.rid} did not return within 10 s")
     st = sched.stats
+    assert policy.gate.is_set() and policy.calls >= 4
     assert st["inference_errors"] == 1 and st["deadline_misses"] == 1
-    assert st["global_applied"] >= 2
+    assert st["global_applied"] >= 2  # call 1 and a call after the late one
     assert any(e[1] == "deadline_miss" for e in sched.events)

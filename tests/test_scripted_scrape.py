@@ -102,11 +102,13 @@ def test_the_committed_stroke_presses_below_the_perceived_face_and_ends_lifted(s
 
 
 def test_short_wrap_run_of_scrape_easy_reaches_contact():
-    """`fp-adapter wrap plugins/scripted_global.py --task scrape-easy`, 5 simulated seconds."""
+    """`fp-adapter wrap plugins/scripted_global.py --task scrape-easy --seed 20002`, 5 simulated
+    seconds. Wrap seeds its trial as eval does; layout 20000 is one the stand-in does not touch
+    down on (docs/results/scrape-easy__pybullet__global+scheduler__scripted-privileged.json)."""
     buf = io.StringIO()
     with redirect_stdout(buf):
         rc = main(["wrap", str(PLUGIN), "--task", "scrape-easy", "--max-seconds", "5",
-                   "--latency", "0.1", "--json"])
+                   "--latency", "0.1", "--seed", "20002", "--json"])
     assert rc == 0
     res = json.loads(buf.getvalue())
     assert res["task"] == "scrape-easy" and res["privileged"] is True

@@ -82,10 +82,21 @@ def test_every_task_has_an_expert_and_a_power_source_prior():
 
 
 # -- push and flip -------------------------------------------------------------------------------
-def test_flip_needs_friction_moment_analysis():
-    """The docstring's threshold: F > m g L / (2 h) for a horizontal push at height h."""
-    m, L, h, g = 0.5, 0.12, 0.035, 9.81
-    assert math.isclose(m * g * L / (2 * h), 8.41, rel_tol=1e-2)
+@pytest.mark.parametrize("variant", TASKS["push-and-flip"].variant_names())
+def test_flip_force_leaves_the_heavy_object_in_place(variant):
+    """The docstring's statics on every variant's layouts: the flip needs ``F > m g L / (2 h)``
+    (``h <= H``, the push height on the back face) and the heavy object slides above
+    ``mu_w M g``; the window between the two must stay wide (3x at the face's top edge) so that
+    flipping never has to push the heavy object."""
+    g = 9.81
+    task = make_task("push-and-flip")
+    task.set_variant(variant)
+    for seed in range(20):
+        p = task.draw(np.random.default_rng(seed))
+        L, _, H = p["box_size"]
+        flip_n = p["box_mass"] * g * L / (2 * H)
+        slide_n = p["wall_friction"] * p["wall_mass"] * g
+        assert slide_n > 3 * flip_n, (variant, seed, flip_n, slide_n)
 
 
 @pytest.mark.parametrize("backend", ["pybullet", "sapien"])

@@ -168,7 +168,11 @@ def test_scripted_stand_in_end_to_end_on_flip_pushes():
     assert res["trials"] == 2 and [t["seed"] for t in res["per_trial"]] == [20000, 20001]
     assert res["seed_warning"] is None and res["local_inference_errors"] == 0
     assert res["stages"]["push"] == 1.0, "the push stage succeeds with the privileged stand-in"
-    assert 0.0 <= res["stages"]["flip"] <= 1.0 and res["final"] == res["stages"]["flip"]
+    # seed 20000 flips, 20001 does not (a fixed latency: the same on every machine), as in the
+    # documented eval row docs/results/push-and-flip__pybullet__global+scheduler__scripted-
+    # privileged.json: wrap seeds its trials as eval does
+    assert [t["stages"]["flip"] for t in res["per_trial"]] == [1.0, 0.0]
+    assert res["stages"]["flip"] == res["final"] == 0.5
     assert res["pushed_distance_cm"] < 5.0 and res["max_contact_force_n"] > 2.0
     assert res["validation"]["phi_derived"] is True and res["validation"]["waypoints"] == 10
     assert "position control" in res["note"]

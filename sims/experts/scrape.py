@@ -30,13 +30,12 @@ import numpy as np
 from fp_adapter.hybrid_controller import MotionForceCommand
 from fp_adapter.spatial import (
     axis_angle_to_matrix,
-    matrix_to_rotvec,
     pose7_split,
-    rotvec_to_matrix,
+    rotation_slerp,
 )
 from sims.experts.base import Expert, force_z, frame_z, motion
 
-__all__ = ["ScrapeExpert", "blade_rotation", "slerp"]
+__all__ = ["ScrapeExpert", "blade_rotation"]
 
 MAX_RETRIES = 2
 
@@ -52,11 +51,6 @@ def blade_rotation(n_out: np.ndarray, s: np.ndarray, alpha: float, yaw: float = 
     z = math.cos(alpha) * n_in + math.sin(alpha) * s
     x = math.cos(alpha) * s - math.sin(alpha) * n_in
     return np.column_stack([x, np.cross(z, x), z])
-
-
-def slerp(R0: np.ndarray, R1: np.ndarray, frac: float) -> np.ndarray:
-    """Rotation ``frac`` (0..1) of the way from ``R0`` to ``R1`` along the geodesic."""
-    return R0 @ rotvec_to_matrix(min(max(frac, 0.0), 1.0) * matrix_to_rotvec(R0.T @ R1))
 
 
 class ScrapeExpert(Expert):
@@ -134,7 +128,7 @@ class ScrapeExpert(Expert):
 
     def _above(self, t, pv):
         p, v, done = self.move(t, self.p_from, self.p_touch + 0.05 * self.n, 0.12)
-        R = slerp(self.R_from, self.R_blade, self._frac(t))
+        R = rotation_slerp(self.R_from, self.R_blade, self._frac(t))
         if done:
             self.p_from = p
             self.goto("descend", t)
