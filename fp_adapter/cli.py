@@ -584,6 +584,110 @@ def wrap_cmd(file: str | None, policy_name: str | None, trials: int, save_plugin
             click.echo(f"{k}: {v}")
 
 
+def _policy_file_or_spec(value: str | None) -> str | None:
+    """``--global-policy``: an existing file or a policy spec (fp_adapter.policy_specs)."""
+    from fp_adapter.policy_specs import is_policy_spec
+
+    if value is None or is_policy_spec(value) or os.path.isfile(value):
+        return value
+    raise click.BadParameter(f"{value!r}: no such file (nor ws://HOST:PORT, lerobot:PATH)",
+                             param_hint="--global-policy")
+
+
+@cli.group("export")
+def export_group() -> None:
+    """Write demonstrations in other ecosystems' formats."""
+
+
+@export_group.command("lerobot")
+@click.argument("demos", type=click.Path(exists=True, file_okay=False))
+@click.argument("out", type=click.Path(file_okay=False))
+@click.option("--fps", type=click.IntRange(1, 1000), default=10, show_default=True,
+              help="Frames per s (LeRobot has one rate for every feature).")
+@click.option("--action-dt", type=click.FloatRange(0.0, 10.0, min_open=True), default=0.1,
+              show_default=True, help="s from a frame to its action (a multiple of 1/fps).")
+@click.option("--labels", default="auto", show_default=True,
+              help="Label method exported as fp.if.* (auto: adaptive when every episode has "
+                   "it; none: no labels).")
+@click.option("--repo-id", default="fp_adapter/demos", show_default=True,
+              help="The dataset's repo_id in its metadata.")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+def export_lerobot_cmd(demos: str, out: str, fps: int, action_dt: float, labels: str,
+                       repo_id: str, as_json: bool) -> None:
+    """Export the episodes in DEMOS as a LeRobotDataset v3 in OUT (new), with LeRobot's own
+    dataset library (pip install 'fp-adapter[lerobot]').
+
+    observation.state = TCP pose [x, y, z, qw, qx, qy, qz] (one quaternion hemisphere) +
+    gripper; observation.environment_state = the wrench; observation.images.<camera>; action =
+    the commanded TCP pose at t + ACTION_DT (absolute) + gripper; fp.wrench_window = the 1 kHz
+    wrench of each frame's interval; fp.camera.*, fp.if.* (labels), fp.t; episode metadata
+    (seed, success, stages) and the conventions in OUT/meta/fp_adapter.json. JSON keys: out,
+    episodes, frames, fps, action_dt, labels, cameras, features.
+    """
+    from fp_adapter.lerobot_export import ExportSettings, export_lerobot
+
+    _check_new_dir(out, "OUT")
+    settings = ExportSettings(fps=fps, action_dt=action_dt, repo_id=repo_id,
+                              labels=None if labels == "none" else labels)
+    _emit(export_lerobot(demos, out, settings, progress=not as_json), as_json)
+
+
+@cli.command("serve")
+@click.argument("policy")
+@click.option("--policy-name", default=None, help="Which policy of the file, when it has several.")
+@click.option("--option", "options", multiple=True, metavar="KEY=VALUE",
+              help="Passed to the policy's factory; repeatable.")
+@click.option("--task", default="push-and-flip", show_default=True,
+              help="Task the policy's factory is told (PolicyContext.task).")
+@click.option("--host", default="127.0.0.1", show_default=True)
+@click.option("--port", type=click.IntRange(0, 65535), default=8000, show_default=True,
+              help="0: any free port (printed).")
+def serve_cmd(policy: str, policy_name: str | None, options: tuple[str, ...], task: str,
+              host: str, port: int) -> None:
+    """Serve POLICY (a plug-in file, an installed name or lerobot:PATH) over openpi's websocket
+    protocol until interrupted; call it with --policy ws://HOST:PORT or openpi's client.
+    Needs pip install 'fp-adapter[serve]'. Prints `serving ... on ws://HOST:PORT` on stderr."""
+    from pathlib import Path
+
+    from fp_adapter.evaluation import resolve_policy_file
+    from fp_adapter.global_policy import PolicyContext
+    from fp_adapter.plugin_manager import make_plugin_manager
+    from fp_adapter.rollout import resolve_task
+    from fp_adapter.serve import PolicyServer
+    from fp_adapter.wrap import find_policy, parse_options
+
+    pm = make_plugin_manager()
+    file, installed = resolve_policy_file(policy)
+    cand, _, info = find_policy(file, policy_name if file else installed, pm)
+    plugin_path = Path(info.path) if info is not None and info.path else None
+    adapter = cand.build(PolicyContext(resolve_task(task, pm), "remote", parse_options(options),
+                                       None, plugin_path, 0))
+    server = PolicyServer(adapter, host, port)
+    server.start()
+    click.echo(f"serving {cand.describe()} on {server.uri} (Ctrl-C stops)", err=True)
+    try:
+        server.serve_forever()
+    except KeyboardInterrupt:
+        server.shutdown()
+
+
+@bench.command("serve")
+@click.option("--policy", "policy_file", default=None,
+              help="Policy file to serve [default: one that holds the pose for 1 s].")
+@click.option("--calls", type=click.IntRange(10, 10**6), default=500, show_default=True)
+@click.option("--image-size", type=click.IntRange(16, 1024), default=128, show_default=True,
+              help="Square images of the two cameras in each observation (px).")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+def bench_serve_cmd(policy_file: str | None, calls: int, image_size: int,
+                    as_json: bool) -> None:
+    """Loopback round trip of the openpi protocol: `fp-adapter serve` in its own process,
+    our client, CALLS inferences of one observation with two IMAGE_SIZE cameras. Prints
+    p50_ms, p95_ms, mean_ms, message_bytes, calls."""
+    from fp_adapter.serve import bench_serve
+
+    _emit(bench_serve(policy_file, calls=calls, image_size=image_size), as_json)
+
+
 # -- closed-loop model selection (fp_adapter.model_selection), shared by train and train-global ---
 SELECT_OPTIONS = ("select_trials", "select_seed", "select_workers", "select_latency",
                   "select_local_latency", "select_max_seconds", "select_backend")
@@ -855,10 +959,11 @@ def plot_frames_cmd(directory: str, index: int, out: str, method: str) -> None:
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--threads", type=click.IntRange(1, 256), default=2, show_default=True,
               help="CPU threads (ignored on CUDA).")
-@click.option("--global-policy", "global_file", type=click.Path(exists=True, dir_okay=False),
+@click.option("--global-policy", "global_file", callback=lambda c, p, v: _policy_file_or_spec(v),
               default=None,
-              help="Global-policy plug-in file whose phi conditions the local policy (frozen; run "
-                   "on every global frame of the demos). Default: the adapter's derived phi.")
+              help="Global-policy plug-in file (or ws://HOST:PORT, lerobot:PATH) whose phi "
+                   "conditions the local policy (frozen; run on every global frame of the "
+                   "demos). Default: the adapter's derived phi.")
 @click.option("--global-option", "global_options", multiple=True, metavar="KEY=VALUE",
               help="Option for the global policy's factory (repeatable), as in `wrap --option`.")
 @click.option("--targets", type=TARGETS, default="commanded", show_default=True, help=TARGETS_HELP)

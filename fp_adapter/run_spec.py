@@ -198,8 +198,13 @@ class RunSpec:
 
 def resolve_policy_file(policy: str) -> tuple[str | None, str | None]:
     """``(file, installed_name)`` for the ``--policy`` value: a ``.py`` path (its loader says
-    when it does not exist), a reference plug-in's name (its file), or else an installed
+    when it does not exist), a reference plug-in's name (its file), a policy spec
+    (``ws://HOST:PORT``, ``lerobot:PATH``: :mod:`fp_adapter.policy_specs`), or else an installed
     policy's name."""
+    from fp_adapter.policy_specs import is_policy_spec
+
+    if is_policy_spec(policy):
+        return None, policy
     p = Path(policy).expanduser()
     if p.suffix == ".py":
         return str(p), None
@@ -212,7 +217,11 @@ def policy_label(policy: str, policy_name: str | None = None) -> str:
     """The name a result is filed under for the ``--policy`` value: a reference plug-in's name
     (also when given as its file), an installed policy's name, or the plug-in file's stem (with
     ``-<policy_name>`` when one of several policies in it was chosen), so that two different
-    files never share result names."""
+    files never share result names; a policy spec's :func:`fp_adapter.policy_specs.spec_label`."""
+    from fp_adapter.policy_specs import is_policy_spec, spec_label
+
+    if is_policy_spec(policy):
+        return spec_label(policy)
     p = Path(policy).expanduser()
     if p.suffix != ".py":
         return policy
@@ -249,7 +258,14 @@ def parse_options(pairs: tuple[str, ...] | list[str]) -> dict[str, str]:
 
 def find_policy(file: str | None, policy: str | None, pm) -> tuple[Candidate, Any, Any]:
     """The policy to run: from ``file`` (a plug-in file) or, without a file, the installed
-    policy named ``policy``. Returns the candidate, the module (or None) and its PluginInfo."""
+    policy named ``policy``, or a policy spec (``ws://HOST:PORT``, ``lerobot:PATH``:
+    :mod:`fp_adapter.policy_specs`) given as either. Returns the candidate, the module (or None)
+    and its PluginInfo."""
+    from fp_adapter.policy_specs import is_policy_spec, spec_candidate
+
+    for spec in (file, policy):
+        if is_policy_spec(spec):
+            return spec_candidate(spec), None, None
     if file is not None:
         module, info = load_plugin_file(pm, file)
         cands = find_candidates(module, pm, info.name)

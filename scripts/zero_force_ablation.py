@@ -34,13 +34,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--out", type=Path, default=None, help="also write the JSON here")
     args = ap.parse_args(argv)
+    from fp_adapter.atomic_io import atomic_write
     from fp_adapter.demonstrations import list_episodes
     from fp_adapter.force_global_policy import (
         demo_observations,
         load_global_checkpoint,
         zero_force_ablation,
     )
-    from fp_adapter.atomic_io import atomic_write
 
     try:
         if args.episodes < 1:

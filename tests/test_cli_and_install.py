@@ -116,7 +116,9 @@ def test_a_plain_install_never_pulls_the_gui_opencv():
     assert "sapien" not in base and "opencv-python" not in base
     assert "opencv-python-headless" in base
     assert _names(proj["optional-dependencies"]["sapien"]) == {"sapien"}
-    assert '".[test,sapien]"' in (ROOT / "scripts" / "install.sh").read_text()
+    install = (ROOT / "scripts" / "install.sh").read_text()
+    assert 'extras="test,sapien,serve"' in install and '-e ".[$extras]"' in install
+    assert 'extras="$extras,lerobot"' in install  # with the CPU torchvision it needs
     torch_req = next(r for r in proj["dependencies"] if r.startswith("torch"))
     from packaging.specifiers import SpecifierSet
 
