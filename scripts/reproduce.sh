@@ -57,14 +57,15 @@ demos scrape-hard scrape-hard pybullet 50 4000
 demos push-and-flip-sapien push-and-flip sapien 30 600
 
 # 1b. the learned vision-only global policy of every task (= plugins/checkpoints/vision_global_*)
-tglobal() {  # task demos epochs
+tglobal() {  # task demos epochs [camera]
   [ -f "$W/ck/vision-$1/config.json" ] || \
-    $FP train-global "$W/demos/$2" --out "$W/ck/vision-$1" --epochs "$3" --threads 2
+    $FP train-global "$W/demos/$2" --out "$W/ck/vision-$1" --epochs "$3" --threads 2 \
+      --camera "${4:-global}"
 }
 tglobal push-and-flip flip64 30
 tglobal plug plug 15
-tglobal scrape-easy scrape-easy 12
-tglobal scrape-hard scrape-hard 12
+tglobal scrape-easy scrape-easy 12 global+wrist   # the wrist view resolves the face's height
+tglobal scrape-hard scrape-hard 12 global+wrist
 
 # 2. local force policies, each on the phi of its task's vision-global policy
 # (= plugins/checkpoints/local_force_<task>), and the ablations

@@ -68,9 +68,12 @@ def test_bad_fields_are_named():
         TrialResult.from_json({k: v for k, v in base.items() if k != "success"}, "r")
 
 
-@pytest.mark.parametrize("sub", ["", "v2", "v3"])
+REPORTS = sorted(str(p.parent.relative_to(RESULTS)) for p in RESULTS.glob("**/report.md"))
+
+
+@pytest.mark.parametrize("sub", REPORTS)
 def test_report_regenerates_the_shipped_report_byte_for_byte(sub, tmp_path, capsys):
-    """`fp-adapter report docs/results[/vN] --out F --no-plots` gives the shipped report.md."""
+    """`fp-adapter report docs/results[/vN] --out F --no-plots` gives every shipped report.md."""
     out = tmp_path / "report.md"
     assert main(["report", str(RESULTS / sub), "--out", str(out), "--no-plots"]) == 0
     capsys.readouterr()
