@@ -25,7 +25,7 @@ DOCUMENTED = {
     "push-and-flip": "v2/push-and-flip__pybullet__force-policy__vision-global__phi-vision-global",
     "plug": "v3/plug__pybullet__force-policy__vision-global__phi-vision-global",
     "scrape-easy": "v4/scrape-easy__pybullet__force-policy__vision-global__phi-vision-global",
-    "scrape-hard": "v3/scrape-hard__pybullet__force-policy__vision-global__phi-vision-global",
+    "scrape-hard": "v4/scrape-hard__pybullet__force-policy__vision-global__phi-vision-global",
 }
 
 
