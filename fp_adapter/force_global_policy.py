@@ -393,27 +393,38 @@ def make_plugin_policy(ctx, kind: str, prefix: str, env_var: str,
 # -- the zero-force ablation ----------------------------------------------------------------------
 def demo_observations(paths: Iterable[str | os.PathLike], camera: str = "global", every: int = 5,
                       history_s: float = 2.0) -> list[dict]:
-    """Observation dicts (the rollout's shape) at every ``every``-th ``camera`` frame of the
+    """Observation dicts (the rollout's shape) at every ``every``-th frame of the first camera of
+    ``camera`` (several joined by ``+``: :func:`~fp_adapter.vision_policy.camera_names`) in the
     episodes ``paths``: ``t`` (the frame's time), the measured TCP pose, twist and wrench at the
-    latest state sample not after it, the last ``history_s`` s of the wrench stream, the frame."""
+    latest state sample not after it, the last ``history_s`` s of the wrench stream, and each
+    camera's latest frame not after ``t``."""
     from fp_adapter.demonstrations import load_episode
+    from fp_adapter.vision_policy import camera_names
 
     if every < 1:
         raise ValueError(f"every must be >= 1, got {every}")
+    names = camera_names(camera)
     out = []
     for p in paths:
         ep = load_episode(p)
         st = ep.state
-        seq = ep.images(camera)
+        seqs = [ep.images(c) for c in names]
+        seq = seqs[0]
         for k in range(0, len(seq), every):
             fr = seq[k]
+            images = {}
+            for c, sq in zip(names, seqs, strict=True):
+                j = int(np.searchsorted(sq.t, fr.t + 1e-9, side="right")) - 1
+                if j >= 0:
+                    f = sq[j]
+                    images[c] = {"rgb": f.rgb, "t": f.t}
             i = max(int(np.searchsorted(st.t, fr.t, side="right")) - 1, 0)
             i0 = int(np.searchsorted(st.t, fr.t - history_s, side="left"))
             out.append({"t": float(fr.t), "tcp_pose": st.tcp_pose[i].copy(),
                         "tcp_twist": st.tcp_twist[i].copy(), "wrench": st.wrench[i].copy(),
                         "wrench_history": {"t": st.t[i0:i + 1].copy(),
                                            "wrench": st.wrench[i0:i + 1].copy()},
-                        "gripper": 0.0, "images": {camera: {"rgb": fr.rgb, "t": fr.t}},
+                        "gripper": 0.0, "images": images,
                         "meta": {"episode": Path(p).name}})
     if not out:
         raise ValueError(f"no {camera!r} frames in the given episodes")

@@ -136,6 +136,12 @@ def test_two_cameras_get_one_tower_each_and_both_reach_the_output(tmp_path):
     assert not np.allclose(a["phi"], b["phi"])
     with pytest.raises(ValueError, match="no 'wrist' image"):
         pol({"t": 0.0, "tcp_pose": tcp, "images": {"global": {"rgb": g}}})
+    from fp_adapter.force_global_policy import demo_observations
+
+    obs = demo_observations(list_episodes(d)[:1], "global+wrist", every=10)
+    assert [o["t"] for o in obs] == pytest.approx([0.0, 10 / 15, 20 / 15, 30 / 15])
+    assert all(set(o["images"]) == {"global", "wrist"} for o in obs)
+    assert obs[1]["images"]["wrist"]["rgb"][0, 0, 0] == 200 - 60 * 10 // 15
     one = VisionMotorNet(VisionPolicyConfig(image_size=SIZE))
     assert not any(k.startswith("extra_convs") for k in one.state_dict())
     with pytest.raises(ValueError, match="expected 3 image channels"):
