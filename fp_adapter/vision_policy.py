@@ -280,7 +280,8 @@ def _episode_samples(ep, horizon: int, dt: float, size: int, camera: str,
 
 def build_dataset(paths: list[Path], horizon: int, dt: float, size: int,
                   camera: str = "global", targets: str = "commanded") -> dict[str, np.ndarray]:
-    """Samples of the episode files ``paths``: ``images`` (S, size, size, 3) uint8, ``poses``
+    """Samples of the episode files ``paths``: ``images`` (S, size, size, 3 x cameras) uint8 (the
+    cameras of ``camera`` stacked along the channels), ``poses``
     (S, 7) measured, ``deltas`` (S, H, 6) of the ``targets`` poses (``"commanded"`` or
     ``"measured"``) relative to them, ``episode`` (S,) indices into ``paths`` and ``t`` (S,) the
     image times (s from the episode's start)."""

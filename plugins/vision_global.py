@@ -1,8 +1,9 @@
 """Learned vision-only global policy (the stand-in for RISE-2), for ``fp-adapter wrap``.
 
-Global camera image + TCP pose -> a 1 s chunk of absolute TCP poses (10 waypoints, 0.1 s apart),
-position control only; its penultimate feature is phi (``fp_adapter.vision_policy``). Train it on
-demonstrations with::
+The checkpoint's camera images (the global camera; the scrape checkpoints also the wrist camera,
+``train-global --camera global+wrist``) + TCP pose -> a 1 s chunk of absolute TCP poses (10
+waypoints, 0.1 s apart), position control only; its penultimate feature is phi
+(``fp_adapter.vision_policy``). Train it on demonstrations with::
 
     fp-adapter collect --task push-and-flip --episodes 40 --image-size 64 --out demos/flip64
     fp-adapter train-global demos/flip64 --out checkpoints/vision_flip
@@ -49,5 +50,5 @@ def fp_register_global_policies(register) -> None:
         return VisionGlobalPolicy.from_checkpoint(checkpoint_for(ctx.task, ctx.options))
 
     register("vision-global", factory,
-             description="learned vision-only policy (global image + TCP pose -> 1 s chunk of "
+             description="learned vision-only policy (camera images + TCP pose -> 1 s chunk of "
                          "absolute TCP poses), stands in for RISE-2; phi = penultimate feature")
