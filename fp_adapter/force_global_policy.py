@@ -69,6 +69,8 @@ from fp_adapter.vision_policy import (
     load_weights,
     pose_features,
     save_checkpoint,
+    shipped_checkpoint,
+    train_epoch,
 )
 
 __all__ = [
@@ -363,17 +365,10 @@ def parse_bool(name: str, value: str | bool) -> bool:
 
 def checkpoint_for(task: str, options: Mapping[str, str], prefix: str, env_var: str,
                    shipped: Path) -> Path:
-    """The checkpoint directory of a reference plug-in: ``options["checkpoint"]`` (relative to
-    the working directory), ``$env_var``, or the shipped ``shipped/<prefix>_<task>/``."""
-    given = options.get("checkpoint") or os.environ.get(env_var)
-    if given:
-        return Path(given).expanduser()
-    path = shipped / f"{prefix}_{task}"
-    if not path.is_dir():
-        raise ValueError(f"no checkpoint for task {task!r} (none shipped in {shipped}): train one "
-                         f"with `fp-adapter train-global DEMOS --model ... --out DIR` and pass "
-                         f"--option checkpoint=DIR")
-    return path
+    """The checkpoint directory of a force-aware reference plug-in
+    (:func:`~fp_adapter.vision_policy.shipped_checkpoint`)."""
+    return shipped_checkpoint(task, options, prefix, env_var, shipped,
+                              "fp-adapter train-global DEMOS --model ... --out DIR")
 
 
 def make_plugin_policy(ctx, kind: str, prefix: str, env_var: str,
@@ -559,19 +554,8 @@ def train_force_policy(demo_dir: str | os.PathLike, out_dir: str | os.PathLike,
     for _ in range(s.epochs):
         model.train()
         perm = rng.permutation(tr_idx)
-        total, count = 0.0, 0
-        for b0 in range(0, perm.shape[0], s.batch_size):
-            idx = torch.from_numpy(perm[b0:b0 + s.batch_size])
-            loss, _ = losses(idx, True)
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            sched.step()
-            total += float(loss.detach()) * idx.shape[0]
-            count += idx.shape[0]
-            bar.update(1)
-            bar.set_postfix(loss=f"{float(loss.detach()):.4f}")
-        train_curve.append(total / max(count, 1))
+        train_curve.append(train_epoch(perm, s.batch_size, lambda idx: losses(idx, True)[0], opt,
+                                       sched, bar))
         if va_idx.shape[0]:
             model.eval()
             with torch.no_grad():

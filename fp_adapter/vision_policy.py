@@ -77,6 +77,8 @@ __all__ = [
     "conv_stack",
     "image_features",
     "camera_names",
+    "train_epoch",
+    "shipped_checkpoint",
     "camera_towers",
     "encode_cameras",
 ]
@@ -551,6 +553,41 @@ def _shift(img, px: int, gen):
     return torch.stack([pad[i, :, dy[i]:dy[i] + h, dx[i]:dx[i] + w] for i in range(b)])
 
 
+def train_epoch(perm: np.ndarray, batch_size: int, loss_of, opt, sched, bar) -> float:
+    """One pass over the sample indices ``perm`` in batches of ``batch_size``: ``loss_of(idx)``
+    (a scalar tensor for a batch of indices), a backward pass and an optimiser and scheduler
+    step per batch, one ``bar`` tick each; returns the sample-weighted mean loss."""
+    torch = _torch()
+    total, count = 0.0, 0
+    for b0 in range(0, perm.shape[0], batch_size):
+        idx = torch.from_numpy(perm[b0:b0 + batch_size])
+        loss = loss_of(idx)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+        total += float(loss.detach()) * idx.shape[0]
+        count += idx.shape[0]
+        bar.update(1)
+        bar.set_postfix(loss=f"{float(loss.detach()):.4f}")
+    return total / max(count, 1)
+
+
+def shipped_checkpoint(task: str, options, prefix: str, env_var: str, shipped: Path,
+                       train_hint: str) -> Path:
+    """The checkpoint directory of a reference plug-in: ``options["checkpoint"]`` (relative to
+    the working directory), ``$env_var``, or the shipped ``shipped/<prefix>_<task>/``;
+    ``train_hint`` is the training command the error suggests when none applies."""
+    given = options.get("checkpoint") or os.environ.get(env_var)
+    if given:
+        return Path(given).expanduser()
+    path = shipped / f"{prefix}_{task}"
+    if not path.is_dir():
+        raise ValueError(f"no checkpoint for task {task!r} (none shipped in {shipped}): train one "
+                         f"with `{train_hint}` and pass --option checkpoint=DIR")
+    return path
+
+
 def _plot_losses(path: Path, train: list[float], val: list[float]) -> None:
     import matplotlib
 
@@ -654,24 +691,14 @@ def train_vision_policy(demo_dir: str | os.PathLike, out_dir: str | os.PathLike,
 
     bar = tqdm(total=s.epochs * steps_per_epoch, desc="train-global", unit="step",
                disable=not progress)
+    def train_loss(idx):
+        img, pose, tgt = batch(idx, True)
+        return loss_fn(model(img, pose)[0], tgt)
+
     for epoch in range(1, s.epochs + 1):
         model.train()
         perm = rng.permutation(tr_idx)
-        total, count = 0.0, 0
-        for b0 in range(0, perm.shape[0], s.batch_size):
-            idx = torch.from_numpy(perm[b0:b0 + s.batch_size])
-            img, pose, tgt = batch(idx, True)
-            pred, _ = model(img, pose)
-            loss = loss_fn(pred, tgt)
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            sched.step()
-            total += float(loss.detach()) * idx.shape[0]
-            count += idx.shape[0]
-            bar.update(1)
-            bar.set_postfix(loss=f"{float(loss.detach()):.4f}")
-        train_curve.append(total / max(count, 1))
+        train_curve.append(train_epoch(perm, s.batch_size, train_loss, opt, sched, bar))
         if va_idx.shape[0]:
             model.eval()
             with torch.no_grad():

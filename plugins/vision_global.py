@@ -17,7 +17,6 @@ reaches the box and pushes; failing at contact is expected (that is what the pap
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 from fp_adapter.hookspecs import hookimpl
@@ -31,15 +30,10 @@ SHIPPED = Path(__file__).resolve().parent / "checkpoints"
 def checkpoint_for(task: str, options, plugin_dir: Path | None = None) -> Path:
     """The checkpoint directory to load: ``options["checkpoint"]`` (relative to the working
     directory), ``$FP_ADAPTER_VISION_CHECKPOINT``, or the shipped one for ``task``."""
-    given = options.get("checkpoint") or os.environ.get(ENV_CHECKPOINT)
-    if given:
-        return Path(given).expanduser()
-    shipped = SHIPPED / f"vision_global_{task}"
-    if not shipped.is_dir():
-        raise ValueError(f"no checkpoint for task {task!r} (none shipped in {SHIPPED}): train one "
-                         f"with `fp-adapter train-global DEMOS --out DIR` and pass "
-                         f"--option checkpoint=DIR")
-    return shipped
+    from fp_adapter.vision_policy import shipped_checkpoint
+
+    return shipped_checkpoint(task, options, "vision_global", ENV_CHECKPOINT, SHIPPED,
+                              "fp-adapter train-global DEMOS --out DIR")
 
 
 @hookimpl
