@@ -404,8 +404,9 @@ def test_a_chunk_beyond_the_limits_is_retimed_not_clipped():
 def test_threaded_faults_are_counted_and_execution_goes_on():
     """Real threads on the scheduler's clock (1 ms of episode time per tick), no wall-clock
     assertion: the second call raises, the third returns only once the loop has run 0.4 s of
-    scheduler time past its launch (deadline 0.25 s), every other call returns before the loop's
-    next tick (the loop waits for it, so that a slow test machine cannot make it late)."""
+    scheduler time past its launch (deadline 0.25 s); every call returns before the loop's next
+    tick once it is let go, and a due call starts before the next tick (the loop waits for both,
+    so that a slow or loaded test machine changes neither when a call starts nor when it ends)."""
     import threading
 
     class Flaky:
@@ -426,6 +427,13 @@ def test_threaded_faults_are_counted_and_execution_goes_on():
                 self.gate.wait(10.0)
             return self.inner(obs)
 
+    def wait_for(cond, what: str) -> None:
+        for _ in range(100_000):
+            if cond():
+                return
+            time.sleep(1e-4)
+        pytest.fail(f"{what} did not happen within 10 s of wall time")
+
     policy = Flaky()
     sched = Scheduler(policy, config=SchedulerConfig(global_deadline_s=0.25, retry_s=0.02))
     robot = Kinematic(start_pose())
@@ -433,19 +441,20 @@ def test_threaded_faults_are_counted_and_execution_goes_on():
         for k in range(1200):
             t = k * 1e-3
             robot.apply(sched.tick(t, robot.pose, robot.twist, robot.wrench).command)
+            launched = sched.stats["global_launched"]
+            # a due call starts before the next tick (launch_due is re-read: a call that has just
+            # failed is briefly due until finish() has set its back-off)
+            wait_for(lambda n=launched, t=t: (sched.stats["global_launched"] > n
+                                              or not sched.launch_due("global", t)),
+                     "a due launch")
             req = sched._inflight["global"]
             if req is None:
                 continue
-            if req.rid == 3:  # the slow call: held, while the loop runs on
-                if t - req.t_launch >= 0.4:
-                    policy.gate.set()
-                continue
-            for _ in range(100_000):  # any other call: returns before the next tick
-                if sched._inflight["global"] is not req:
-                    break
-                time.sleep(1e-4)
-            else:
-                pytest.fail(f"inference {req.rid} did not return within 10 s")
+            if req.rid == 3:  # the slow call: held while the loop runs on, then let go
+                if t - req.t_launch < 0.4:
+                    continue
+                policy.gate.set()
+            wait_for(lambda r=req: sched._inflight["global"] is not r, f"inference {req.rid}")
     st = sched.stats
     assert policy.gate.is_set() and policy.calls >= 4
     assert st["inference_errors"] == 1 and st["deadline_misses"] == 1
