@@ -28,8 +28,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without install
 
-from fp_adapter.evaluation import run_eval, stage_line, summary_view, write_results  # noqa: E402
-from fp_adapter.run_spec import RunSpec  # noqa: E402
+from fp_adapter.evaluation.eval_runs import run_eval, stage_line, summary_view, write_results  # noqa: E402
+from fp_adapter.evaluation.run_spec import RunSpec  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = ROOT / "plugins" / "checkpoints" / "local_force_push-and-flip"
@@ -38,8 +38,8 @@ SHIPPED = ROOT / "plugins" / "checkpoints" / "local_force_push-and-flip"
 def train_local(work: Path, episodes: int = 16, epochs: int = 4, workers: int = 2) -> Path:
     """Collect ``episodes`` expert demonstrations (64 px), label them (adaptive interaction
     frames) and train a local force policy for ``epochs``; returns the checkpoint directory."""
-    from fp_adapter.labelling import label_dir
-    from fp_adapter.training import TrainConfig, train
+    from fp_adapter.frames.labelling import label_dir
+    from fp_adapter.learning.training import TrainConfig, train
     from sims.collect import collect
 
     demos, ck = work / "demos", work / "local_ck"

@@ -2,9 +2,9 @@
 build its choices from them at start-up).
 
 * A **run method** says how a trial executes the global policy (``RolloutConfig.method``,
-  ``fp-adapter eval/wrap --method``; what each does: ``fp_adapter.rollout.METHOD_NOTES``).
+  ``fp-adapter eval/wrap --method``; what each does: ``fp_adapter.evaluation.rollout.METHOD_NOTES``).
 * A **frame method** recovers interaction frames from demonstrations (``fp-adapter label
-  --method``; the functions: ``fp_adapter.frame_baselines.FRAME_RECOVERY``), the paper's first.
+  --method``; the functions: ``fp_adapter.frames.frame_baselines.FRAME_RECOVERY``), the paper's first.
 """
 
 from __future__ import annotations

@@ -215,7 +215,8 @@ def matrices_to_rot6d(R: np.ndarray) -> np.ndarray:
 
 def rot6d_to_matrices(r6: np.ndarray) -> np.ndarray:
     """(..., 6) ``[x; y]`` column pairs -> (..., 3, 3) rotations by Gram-Schmidt (columns x, y,
-    z); the numpy twin of :func:`fp_adapter.local_policy.rot6d_to_matrix` (torch, for training)."""
+    z); the numpy twin of :func:`fp_adapter.learning.local_network.rot6d_to_matrix` (torch, for
+    training)."""
     a1, a2 = r6[..., 0:3], r6[..., 3:6]
     b1 = a1 / np.maximum(np.linalg.norm(a1, axis=-1, keepdims=True), 1e-8)
     a2 = a2 - (b1 * a2).sum(axis=-1, keepdims=True) * b1

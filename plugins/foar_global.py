@@ -5,7 +5,7 @@ The vision + wrench-history policy of ``plugins/vision_force_global.py`` with th
 multiplied by a predicted contact probability (after FoAR, He et al. 2024): a small head on the
 image and pose features predicts whether the tool is in contact now or within the chunk, trained
 on labels from a force threshold (1 N on the demos' 1 kHz force norm), so force reaches the chunk
-only where contact is predicted (``fp_adapter.force_global_policy``). Output: a 1 s chunk of
+only where contact is predicted (``fp_adapter.learning.force_global_policy``). Output: a 1 s chunk of
 absolute TCP poses, position control only, executed through the scheduler. Train it with::
 
     fp-adapter train-global demos/flip64 --model foar --out checkpoints/foar_flip
@@ -21,7 +21,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from fp_adapter.hookspecs import hookimpl
+from fp_adapter.plugins.hookspecs import hookimpl
 
 __version__ = "0.1.0"
 
@@ -32,7 +32,7 @@ SHIPPED = Path(__file__).resolve().parent / "checkpoints"
 @hookimpl
 def fp_register_global_policies(register) -> None:
     def factory(ctx):
-        from fp_adapter.force_global_policy import make_plugin_policy
+        from fp_adapter.learning.force_global_policy import make_plugin_policy
 
         return make_plugin_policy(ctx, "foar", "foar_global", ENV_CHECKPOINT, SHIPPED)
 

@@ -47,7 +47,7 @@ import math
 
 import numpy as np
 
-from fp_adapter.hookspecs import hookimpl
+from fp_adapter.plugins.hookspecs import hookimpl
 from fp_adapter.spatial import axis_angle_to_matrix, matrix_to_quat, pose7_from, quat_to_matrix
 
 __version__ = "0.1.0"

@@ -4,8 +4,8 @@
 The vision-only policy of ``plugins/vision_global.py`` with a wrench-history input: the last 1 s
 of the 1 kHz F/T stream resampled to the policy's 10 Hz (ten 0.1 s bin means, normalised),
 through an MLP concatenated with the image and pose features
-(``fp_adapter.force_global_policy``). Output: a 1 s chunk of absolute TCP poses, position control
-only, executed through the scheduler like every global policy. Train it on demonstrations with::
+(``fp_adapter.learning.force_global_policy``). Output: a 1 s chunk of absolute TCP poses, position
+control only, executed through the scheduler like every global policy. Train it on demonstrations with::
 
     fp-adapter collect --task push-and-flip --episodes 40 --image-size 64 --out demos/flip64
     fp-adapter train-global demos/flip64 --model vision-force --out checkpoints/vision_force_flip
@@ -21,7 +21,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from fp_adapter.hookspecs import hookimpl
+from fp_adapter.plugins.hookspecs import hookimpl
 
 __version__ = "0.1.0"
 
@@ -32,7 +32,7 @@ SHIPPED = Path(__file__).resolve().parent / "checkpoints"
 @hookimpl
 def fp_register_global_policies(register) -> None:
     def factory(ctx):
-        from fp_adapter.force_global_policy import make_plugin_policy
+        from fp_adapter.learning.force_global_policy import make_plugin_policy
 
         return make_plugin_policy(ctx, "vision-force", "vision_force_global", ENV_CHECKPOINT,
                                   SHIPPED)

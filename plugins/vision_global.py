@@ -3,7 +3,7 @@
 The checkpoint's camera images (the global camera; the scrape checkpoints also the wrist camera,
 ``train-global --camera global+wrist``) + TCP pose -> a 1 s chunk of absolute TCP poses (10
 waypoints, 0.1 s apart), position control only; its penultimate feature is phi
-(``fp_adapter.vision_policy``). Train it on demonstrations with::
+(``fp_adapter.learning.vision_policy``). Train it on demonstrations with::
 
     fp-adapter collect --task push-and-flip --episodes 40 --image-size 64 --out demos/flip64
     fp-adapter train-global demos/flip64 --out checkpoints/vision_flip
@@ -19,7 +19,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from fp_adapter.hookspecs import hookimpl
+from fp_adapter.plugins.hookspecs import hookimpl
 
 __version__ = "0.1.0"
 
@@ -30,7 +30,7 @@ SHIPPED = Path(__file__).resolve().parent / "checkpoints"
 def checkpoint_for(task: str, options, plugin_dir: Path | None = None) -> Path:
     """The checkpoint directory to load: ``options["checkpoint"]`` (relative to the working
     directory), ``$FP_ADAPTER_VISION_CHECKPOINT``, or the shipped one for ``task``."""
-    from fp_adapter.vision_policy import shipped_checkpoint
+    from fp_adapter.learning.vision_policy import shipped_checkpoint
 
     return shipped_checkpoint(task, options, "vision_global", ENV_CHECKPOINT, SHIPPED,
                               "fp-adapter train-global DEMOS --out DIR")
@@ -39,7 +39,7 @@ def checkpoint_for(task: str, options, plugin_dir: Path | None = None) -> Path:
 @hookimpl
 def fp_register_global_policies(register) -> None:
     def factory(ctx):
-        from fp_adapter.vision_policy import VisionGlobalPolicy
+        from fp_adapter.learning.vision_policy import VisionGlobalPolicy
 
         return VisionGlobalPolicy.from_checkpoint(checkpoint_for(ctx.task, ctx.options))
 

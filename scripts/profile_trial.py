@@ -40,18 +40,20 @@ import sys
 COMPONENTS: dict[str, list[tuple[str, str]]] = {
     "physics": [("sims/pybullet_backend.py", "step"), ("sims/pybullet_backend.py", "read"),
                 ("sims/sapien_backend.py", "step"), ("sims/sapien_backend.py", "read")],
-    "controller": [("fp_adapter/hybrid_controller.py", "compute"),
-                   ("fp_adapter/hybrid_controller.py", "set_command")],
-    "command": [("fp_adapter/hybrid_controller.py", "__post_init__"),
-                ("fp_adapter/hybrid_controller.py", "with_motion")],
-    "scheduler": [("fp_adapter/scheduler.py", "tick"), ("fp_adapter/scheduler.py", "poll")],
-    "planner": [("fp_adapter/planning.py", "step"), ("fp_adapter/planning.py", "set_targets"),
-                ("fp_adapter/planning.py", "project")],
-    "local inference": [("fp_adapter/local_inference.py", "__call__")],
-    "global inference": [("fp_adapter/rollout.py", "__call__")],  # _Timed: both policies
+    "controller": [("fp_adapter/runtime/hybrid_controller.py", "compute"),
+                   ("fp_adapter/runtime/hybrid_controller.py", "set_command")],
+    "command": [("fp_adapter/runtime/hybrid_controller.py", "__post_init__"),
+                ("fp_adapter/runtime/hybrid_controller.py", "with_motion")],
+    "scheduler": [("fp_adapter/runtime/scheduler.py", "tick"),
+                  ("fp_adapter/runtime/scheduler.py", "poll")],
+    "planner": [("fp_adapter/runtime/planning.py", "step"),
+                ("fp_adapter/runtime/planning.py", "set_targets"),
+                ("fp_adapter/runtime/planning.py", "project")],
+    "local inference": [("fp_adapter/learning/local_inference.py", "__call__")],
+    "global inference": [("fp_adapter/evaluation/rollout.py", "__call__")],  # _Timed: both policies
     "rendering": [("sims/env.py", "_render_if_due")],
 }
-TOTAL = ("fp_adapter/rollout.py", "run_trial")
+TOTAL = ("fp_adapter/evaluation/rollout.py", "run_trial")
 TASK_HOOK = "on_tick"
 
 

@@ -1,7 +1,7 @@
 """Does a learned global policy use force at all? The zero-force ablation on demonstrations.
 
 For each checkpoint directory (``vision-global``, ``vision-force-global`` or ``foar-global``;
-``fp_adapter.force_global_policy.load_global_checkpoint``) this runs the policy on the same
+``fp_adapter.learning.force_global_policy.load_global_checkpoint``) this runs the policy on the same
 observations built from the demonstrations in DEMOS (every ``--every``-th global image of the
 first ``--episodes`` episodes: image, measured TCP pose, the last 2 s of the 1 kHz wrench), once
 as recorded and once with the wrench and its history replaced by zeros, and prints the mean L2
@@ -35,8 +35,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=None, help="also write the JSON here")
     args = ap.parse_args(argv)
     from fp_adapter.atomic_io import atomic_write
-    from fp_adapter.demonstrations import list_episodes
-    from fp_adapter.force_global_policy import (
+    from fp_adapter.data.demonstrations import list_episodes
+    from fp_adapter.learning.force_global_policy import (
         demo_observations,
         load_global_checkpoint,
         zero_force_ablation,

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 from numba import njit
 
-from fp_adapter.camera import CameraImage
+from fp_adapter.data.camera import CameraImage
 from fp_adapter.spatial import cross3, pose7_from
 from sims.robot import HOME_Q, PROBE, TOOL_LINK, ToolSpec, build_robot_urdf, joint_limits
 

@@ -3,7 +3,7 @@
 One HDF5 file per episode (``episode_000000.h5``, ...), each written atomically and created
 exclusively, so an interrupted collection leaves every finished episode readable and two
 collections into one directory never overwrite each other. Each episode claims the lowest free
-index (:func:`fp_adapter.recording_safety.claim_episode`: gaps are filled, concurrent collects
+index (:func:`fp_adapter.data.recording_safety.claim_episode`: gaps are filled, concurrent collects
 interleave) and the episode at index ``i`` uses layout seed ``seed + i`` and operator seed
 ``seed + i + 10**6``: the seed follows the index, so resuming a collection never repeats a
 demonstration and a collection is reproducible whatever the worker count. Stale temp files and
@@ -29,7 +29,7 @@ def collect_episode(task_name: str, backend: str, seed: int, path: str | Path,
     """Run the expert once and write the episode to ``path`` (``renumber``: to the next free
     index should another writer take ``path`` meanwhile); returns a summary dict."""
     from fp_adapter import __version__
-    from fp_adapter.demonstrations import EpisodeWriter
+    from fp_adapter.data.demonstrations import EpisodeWriter
     from sims.env import TaskEnv, default_cameras
     from sims.experts import make_expert
     from sims.tasks import make_task, resolve_task_name
@@ -78,18 +78,18 @@ def collect_claimed(task_name: str, backend: str, out: str | Path, seed_base: in
                     image_size: int = 128) -> dict:
     """Claim the next free index of ``out`` with its seed ``seed_base + index``, record that
     episode, release the claim; the episode's summary (with ``index``). A seed outside the
-    demonstration range (:data:`fp_adapter.seeds.DEMO_SEEDS`) is refused: held-out layouts are
+    demonstration range (:data:`fp_adapter.data.seeds.DEMO_SEEDS`) is refused: held-out layouts are
     never recorded as demonstrations."""
-    from fp_adapter.demonstrations import episode_index
-    from fp_adapter.recording_safety import claimed
-    from fp_adapter.seeds import DEMO_SEEDS, seed_role
+    from fp_adapter.data.demonstrations import episode_index
+    from fp_adapter.data.recording_safety import claimed
+    from fp_adapter.data.seeds import DEMO_SEEDS, seed_role
 
     with claimed(out, task_name, seed_base) as claim:
         if seed_role(claim.seed) != "demo":
             raise ValueError(f"{claim.path}: its layout seed {claim.seed} (= seed {seed_base} + "
                              f"index {claim.index}) is a {seed_role(claim.seed)} seed; "
                              f"demonstrations use seeds below {DEMO_SEEDS.stop} "
-                             "(fp_adapter.seeds)")
+                             "(fp_adapter.data.seeds)")
         res = collect_episode(task_name, backend, claim.seed, claim.path, image_size,
                               renumber=True)
     return {**res, "index": episode_index(res["path"])}
@@ -110,7 +110,7 @@ def collect(task_name: str, backend: str, episodes: int, out: str | Path, seed: 
     """
     from tqdm import tqdm
 
-    from fp_adapter.recording_safety import clean_stale
+    from fp_adapter.data.recording_safety import clean_stale
     from sims.tasks import resolve_task_name
 
     task_name = resolve_task_name(task_name)

@@ -2,7 +2,7 @@
 
 ``env.reset(seed=...)`` builds a new randomised layout and returns ``(obs, info)``;
 ``env.step(cmd)`` executes one control period (``1 / control_hz`` s, 20 ms by default) of the
-atomic :class:`~fp_adapter.hybrid_controller.MotionForceCommand` ``cmd`` and returns
+atomic :class:`~fp_adapter.runtime.hybrid_controller.MotionForceCommand` ``cmd`` and returns
 ``(obs, reward, terminated, truncated, info)``. Between two 50 Hz commands the pose target advances
 with the command's feed-forward twist (a first-order hold), as a motion-force controller
 interpolates its streamed targets.
@@ -15,11 +15,11 @@ tool); ``images``: camera name -> ``{"rgb", "depth", "t", "K", "pose"}`` of the 
 ``meta``: frames and conventions, the renderer that produced the images; ``wrench_history``:
 the last :data:`WRENCH_HISTORY_S` s of the 1 kHz F/T stream, ``{"t": (N,) s, "wrench": (N, 6)}``
 (same convention as ``wrench``, oldest first, the latest sample last), for policies that take a
-window of the wrench (the force-aware baselines, ``fp_adapter.force_global_policy``).
+window of the wrench (the force-aware baselines, ``fp_adapter.learning.force_global_policy``).
 ``info``: ``stages`` (accumulated stage-wise scores), ``success``, ``phase``, ``fault``,
 ``privileged`` (object poses; for experts and metrics only), ``gt_frame``.
 
-A recorder (``fp_adapter.demonstrations.EpisodeWriter``) gets every 1 kHz state, every image, the
+A recorder (``fp_adapter.data.demonstrations.EpisodeWriter``) gets every 1 kHz state, every image, the
 ground-truth frame at the control rate, stage events (``"push"``, ``"flip_partial"``, ...),
 task-phase changes as events named ``"phase:<name>"`` (the phases of the task's
 ``power_source_prior``) and the command stream: ``add_command(t, cmd, pose, target_hold)`` on the
@@ -28,7 +28,7 @@ fault's hold), with the controller's pose target at that tick; after a rejected 
 predecessor keeps running, the same command again with its advanced target, so that "pose + twist
 x (t - t_row)" is the target at every later tick until the next row. ``target_hold`` is True when
 :meth:`TaskEnv.step` advances the target along the twist (False for ticks driven one by one, as
-``fp_adapter.robot_interface.SimRobot`` does).
+``fp_adapter.runtime.robot_interface.SimRobot`` does).
 
 Scripted external push (:class:`Disturbance`, a contact-robustness experiment): give
 ``TaskEnv(..., disturbance=d)`` or call ``env.set_disturbance(d)`` (either takes effect at the next
@@ -38,7 +38,7 @@ trigger fires and lasts ``duration_s``; ``env.disturbance_window`` holds ``(t_on
 reset) once the trigger has fired, ``None`` before (or if it never fires). The recorder gets the
 events ``"disturbance:on"`` and ``"disturbance:off"``. The push acts on the robot's own link, not on
 the tool, so the F/T sensor sees only its dynamic effect. The window also applies when
-``fp_adapter.robot_interface.SimRobot`` drives the env tick by tick.
+``fp_adapter.runtime.robot_interface.SimRobot`` drives the env tick by tick.
 """
 
 from __future__ import annotations
@@ -49,13 +49,13 @@ from typing import Protocol
 
 import numpy as np
 
-from fp_adapter.hybrid_controller import (
+from fp_adapter.runtime.hybrid_controller import (
     CommandRejected,
     ControllerFault,
     HybridForcePositionController,
     MotionForceCommand,
 )
-from fp_adapter.robot_model import RobotModel
+from fp_adapter.runtime.robot_model import RobotModel
 from fp_adapter.spatial import matrix_to_quat
 from sims.base import ROBOT_LINKS, Backend, CameraSpec
 from sims.robot import HOME_Q
@@ -71,7 +71,7 @@ WRENCH_HISTORY_S = 2.0  # s of the 1 kHz wrench stream kept for the observation'
 
 
 class Recorder(Protocol):
-    """What the environment feeds a demonstration writer (see ``fp_adapter.demonstrations``)."""
+    """What the environment feeds a demonstration writer (see ``fp_adapter.data.demonstrations``)."""
 
     def add_state(self, t: float, tcp_pose: np.ndarray, tcp_twist: np.ndarray, wrench: np.ndarray,
                   q: np.ndarray, dq: np.ndarray, gripper: float) -> None: ...
@@ -262,7 +262,8 @@ class TaskEnv:
             self.be.close()
             self.be = None
 
-    # -- driven tick by tick (a robot driver: fp_adapter.robot_interface.SimRobot) ---------------
+    # -- driven tick by tick (a robot driver: fp_adapter.runtime.robot_interface.SimRobot)
+    # ---------------
     @property
     def t(self) -> float:
         """Simulation time (s from reset) of the next tick."""

@@ -26,7 +26,7 @@ import numpy as np
 import pybullet as pb
 from numba import njit
 
-from fp_adapter.camera import CameraImage
+from fp_adapter.data.camera import CameraImage
 from fp_adapter.spatial import cross3, quat_from_xyzw, quat_to_matrix, quat_to_xyzw
 from sims.base import (
     GRAVITY,

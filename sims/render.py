@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 
-from fp_adapter.camera import CameraImage
+from fp_adapter.data.camera import CameraImage
 from fp_adapter.spatial import matrix_to_quat, pose7_split, quat_to_xyzw
 from sims.base import CameraSpec, ObjectSpec
 from sims.robot import ARM_JOINTS, ToolSpec, build_robot_urdf

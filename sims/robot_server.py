@@ -1,4 +1,4 @@
-"""A simulated robot served over a loopback socket (the server of ``fp_adapter.robot_wire``).
+"""A simulated robot served over a loopback socket (the server of ``fp_adapter.runtime.robot_wire``).
 
 ``python -m sims.robot_server --task flip --mode realtime --port 0`` builds a task environment,
 prints ``LISTENING <port>`` on stdout and serves one client at a time: its control connection
@@ -7,7 +7,7 @@ prints ``LISTENING <port>`` on stdout and serves one client at a time: its contr
 to it unchanged.
 
 * ``--mode stepped``: one tick per ``wait`` request, so a trial over the socket is the same, bit
-  for bit, as one on ``fp_adapter.robot_interface.SimRobot``;
+  for bit, as one on ``fp_adapter.runtime.robot_interface.SimRobot``;
 * ``--mode realtime``: a thread ticks at 1 kHz on the wall clock (absolute schedule; a tick that
   is late runs at once) whatever the client does; each tick that runs without a new command since
   the previous tick counts as missed (``missed_ticks`` in every state).
@@ -26,9 +26,15 @@ import time
 
 import numpy as np
 
-from fp_adapter.hybrid_controller import CommandRejected, ControllerFault
-from fp_adapter.robot_interface import SimRobot
-from fp_adapter.robot_wire import Message, WireError, command_from_arrays, recv_message, send_message
+from fp_adapter.runtime.hybrid_controller import CommandRejected, ControllerFault
+from fp_adapter.runtime.robot_interface import SimRobot
+from fp_adapter.runtime.robot_wire import (
+    Message,
+    WireError,
+    command_from_arrays,
+    recv_message,
+    send_message,
+)
 
 __all__ = ["RobotServer", "main"]
 
@@ -175,7 +181,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--host", default="127.0.0.1")
     ap.add_argument("--port", type=int, default=0, help="0: a free port (printed)")
     args = ap.parse_args(argv)
-    from fp_adapter.builtin_plugins import make_task_env
+    from fp_adapter.plugins.builtin import make_task_env
 
     env = make_task_env(args.task, args.backend, args.image_size,
                         tuple(c for c in args.cameras.split(",") if c), None)

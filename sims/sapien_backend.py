@@ -103,7 +103,7 @@ import warnings
 
 import numpy as np
 
-from fp_adapter.camera import CameraImage
+from fp_adapter.data.camera import CameraImage
 from fp_adapter.spatial import cross3, frame_with_z, matrix_to_quat, pose7_split, quat_to_matrix
 from sims.base import (
     GRAVITY,

@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from fp_adapter.action_chunk import (
+from fp_adapter.runtime.action_chunk import (
     ActionChunk,
     ChunkError,
     matrices_to_quats,

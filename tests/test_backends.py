@@ -11,7 +11,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from fp_adapter.robot_model import RobotModel
+from fp_adapter.runtime.robot_model import RobotModel
 from fp_adapter.spatial import axis_angle_to_matrix, matrix_to_quat, quat_to_matrix
 from sims.base import GRAVITY, BackendConfig, CameraSpec, ObjectSpec, ft_to_tcp_wrench
 from sims.robot import HOME_Q

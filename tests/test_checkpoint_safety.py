@@ -10,8 +10,8 @@ from pathlib import Path
 import pytest
 import torch
 
-import fp_adapter.local_checkpoint as lc
-from fp_adapter.local_checkpoint import (
+import fp_adapter.learning.local_checkpoint as lc
+from fp_adapter.learning.local_checkpoint import (
     CONFIG_FILE,
     HASH_FIELD,
     WEIGHTS_FILE,
@@ -26,8 +26,8 @@ from fp_adapter.local_checkpoint import (
     save_checkpoint,
     tensors_to_bytes,
 )
-from fp_adapter.local_dataset import DerivedPhi
-from fp_adapter.local_policy import LocalPolicyConfig, LocalPolicyNet
+from fp_adapter.learning.local_dataset import DerivedPhi
+from fp_adapter.learning.local_network import LocalPolicyConfig, LocalPolicyNet
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = LocalPolicyConfig(image_size=16, widths=(4, 8, 8, 8), embed_dim=16, history=8, horizon=4,
@@ -149,7 +149,7 @@ def test_an_oversized_weights_file_is_refused_before_reading(tmp_path):
 
 
 def test_shipped_checkpoints_load_with_their_hashes():
-    from fp_adapter.vision_policy import load_checkpoint as load_vision
+    from fp_adapter.learning.vision_policy import load_checkpoint as load_vision
 
     d = ROOT / "plugins" / "checkpoints"
     net, cfg = load_checkpoint(d / "local_force_push-and-flip")

@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from fp_adapter.action_chunk import GridChunk
-from fp_adapter.chunk_merging import (
+from fp_adapter.runtime.action_chunk import GridChunk
+from fp_adapter.runtime.chunk_merging import (
     DTWMerger,
     LatestOnlyMerger,
     MergeContext,

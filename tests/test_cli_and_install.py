@@ -181,7 +181,7 @@ def test_json_errors_print_one_error_object_on_stdout(capsys):
 
 
 def test_os_errors_exit_2_with_one_line_naming_the_path(tmp_path, monkeypatch, capsys):
-    import fp_adapter.demonstrations as dm
+    import fp_adapter.data.demonstrations as dm
 
     def denied(directory):
         raise PermissionError(13, "Permission denied", str(tmp_path / "episode_000000.h5"))
@@ -216,7 +216,7 @@ def test_atomic_write_names_the_path_of_an_os_error(tmp_path, monkeypatch):
 
 
 def test_internal_errors_are_not_user_errors(monkeypatch, capsys):
-    import fp_adapter.demonstrations as dm
+    import fp_adapter.data.demonstrations as dm
 
     def bug(directory):
         raise TypeError("a bug")
@@ -249,18 +249,19 @@ def _unwritable(tmp_path: Path) -> Path:
 
 @pytest.mark.parametrize(("args", "target"), [
     (["collect", "--task", "flip", "--episodes", "1", "--out", "{ro}/demos"], "sims.collect:collect"),
-    (["train", "{tmp}", "--out", "{ro}/ck"], "fp_adapter.training:train"),
-    (["train-global", "{tmp}", "--out", "{ro}/ck"], "fp_adapter.vision_policy:train_vision_policy"),
+    (["train", "{tmp}", "--out", "{ro}/ck"], "fp_adapter.learning.training:train"),
+    (["train-global", "{tmp}", "--out", "{ro}/ck"],
+     "fp_adapter.learning.vision_policy:train_vision_policy"),
     (["eval", "--task", "flip", "--policy", "scripted-privileged", "--out", "{ro}/res"],
-     "fp_adapter.evaluation:run_eval"),
-    (["label", "{ro}"], "fp_adapter.labelling:label_dir"),
+     "fp_adapter.evaluation.eval_runs:run_eval"),
+    (["label", "{ro}"], "fp_adapter.frames.labelling:label_dir"),
     (["plot", "{tmp}", "--episode", "0", "--out", "{ro}/e.png"],
-     "fp_adapter.demonstrations:list_episodes"),
+     "fp_adapter.data.demonstrations:list_episodes"),
     (["plot-frames", "{tmp}", "--episode", "0", "--out", "{ro}/f.png"],
-     "fp_adapter.demonstrations:list_episodes"),
-    (["report", "{tmp}", "--out", "{ro}/report.md"], "fp_adapter.report:write_report"),
+     "fp_adapter.data.demonstrations:list_episodes"),
+    (["report", "{tmp}", "--out", "{ro}/report.md"], "fp_adapter.evaluation.report:write_report"),
     (["wrap", str(ROOT / "plugins" / "scripted_global.py"), "--save-plugin", "{ro}/pkg"],
-     "fp_adapter.wrap:wrap"),
+     "fp_adapter.evaluation.wrap:wrap"),
 ])
 def test_an_unwritable_output_fails_first_with_one_line(args, target, tmp_path, monkeypatch,
                                                         capsys):

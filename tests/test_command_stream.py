@@ -10,10 +10,10 @@ import h5py
 import numpy as np
 import pytest
 
-from fp_adapter import demonstrations as dm
 from fp_adapter.cli import main
-from fp_adapter.hybrid_controller import MotionForceCommand
-from fp_adapter.local_dataset import PoseStream, action_targets, target_stream
+from fp_adapter.data import demonstrations as dm
+from fp_adapter.learning.local_dataset import PoseStream, action_targets, target_stream
+from fp_adapter.runtime.hybrid_controller import MotionForceCommand
 from fp_adapter.spatial import axis_angle_to_matrix, frame_with_z, matrix_to_quat, quat_to_matrix
 
 META = {"task": "plug", "backend": "pybullet", "seed": 3, "parameters": {}}
@@ -311,7 +311,7 @@ def test_commanded_action_targets_lead_by_the_commanded_offset(episode):
 
 
 def test_vision_dataset_learns_commanded_or_measured_targets(tmp_path):
-    from fp_adapter.vision_policy import build_dataset
+    from fp_adapter.learning.vision_policy import build_dataset
 
     path = write_episode(tmp_path / dm.episode_filename(0), image=True)
     cmd = build_dataset([path], horizon=3, dt=0.1, size=16)  # commanded by default

@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from fp_adapter import dtw_alignment as da
-from fp_adapter.dtw_alignment import DTWWeights, align_chunk, consumption_cap, dtw_entry
+from fp_adapter.runtime import dtw_alignment as da
+from fp_adapter.runtime.dtw_alignment import DTWWeights, align_chunk, consumption_cap, dtw_entry
 from fp_adapter.spatial import axis_angle_to_matrix, matrix_to_quat
 
 DT = 0.02

@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from fp_adapter import demonstrations as dm
-from fp_adapter.eval_plots import (
+from fp_adapter.data import demonstrations as dm
+from fp_adapter.evaluation.plots import (
     demo_force_band,
     force_band,
     in_band_fraction,
@@ -17,8 +17,8 @@ from fp_adapter.eval_plots import (
     plot_stage_bars,
     result_traces,
 )
-from fp_adapter.hybrid_controller import MotionForceCommand
-from fp_adapter.report import ci95
+from fp_adapter.evaluation.report import ci95
+from fp_adapter.runtime.hybrid_controller import MotionForceCommand
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 

@@ -13,11 +13,11 @@ import pytest
 import torch
 
 from fp_adapter.cli import cli, main
-from fp_adapter.local_checkpoint import save_checkpoint
-from fp_adapter.local_dataset import DerivedPhi
-from fp_adapter.local_policy import LocalPolicyConfig, LocalPolicyNet
+from fp_adapter.evaluation.rollout import RolloutConfig, run_trial, scheduler_config
+from fp_adapter.learning.local_checkpoint import save_checkpoint
+from fp_adapter.learning.local_dataset import DerivedPhi
+from fp_adapter.learning.local_network import LocalPolicyConfig, LocalPolicyNet
 from fp_adapter.methods import FRAME_METHODS, RUN_METHODS
-from fp_adapter.rollout import RolloutConfig, run_trial, scheduler_config
 
 TINY = LocalPolicyConfig(image_size=16, widths=(4, 8, 8, 8), embed_dim=16, history=8, horizon=4,
                          gru_hidden=16, head_hidden=(16, 8), mip_hidden=32,
@@ -227,7 +227,7 @@ def test_ray_executor_gives_the_local_results(tmp_path, capsys):
 def test_results_are_named_from_the_file_stem_and_never_overwritten(tmp_path):
     """Two different plug-in files that both call their object `policy` get different result
     names; a second result of the same name is written beside the first, not over it."""
-    from fp_adapter.evaluation import REFERENCE_POLICIES, policy_label, write_results
+    from fp_adapter.evaluation.eval_runs import REFERENCE_POLICIES, policy_label, write_results
 
     assert policy_label("/a/pusher_v1.py") == "pusher_v1"
     assert policy_label("/b/pusher_v2.py") == "pusher_v2"

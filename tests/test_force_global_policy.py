@@ -13,8 +13,8 @@ import pytest
 import torch
 
 from fp_adapter.cli import main
-from fp_adapter.demonstrations import EpisodeWriter, episode_filename, list_episodes
-from fp_adapter.force_global_policy import (
+from fp_adapter.data.demonstrations import EpisodeWriter, episode_filename, list_episodes
+from fp_adapter.learning.force_global_policy import (
     CHECKPOINT_FORMAT,
     ForceGlobalPolicy,
     ForceInputConfig,
@@ -30,9 +30,9 @@ from fp_adapter.force_global_policy import (
     zero_force_ablation,
     zero_force_observation,
 )
-from fp_adapter.global_policy import PolicyContext
-from fp_adapter.local_checkpoint import CheckpointError, rehash_checkpoint
-from fp_adapter.vision_policy import TrainSettings, VisionPolicyConfig, train_vision_policy
+from fp_adapter.learning.local_checkpoint import CheckpointError, rehash_checkpoint
+from fp_adapter.learning.vision_policy import TrainSettings, VisionPolicyConfig, train_vision_policy
+from fp_adapter.plugins.global_policy import PolicyContext
 
 ROOT = Path(__file__).resolve().parents[1]
 SIZE = 32
@@ -46,7 +46,7 @@ def _force_demo(path: Path, seed: int, duration: float = 2.0) -> None:
     meta = {"task": "push-and-flip", "backend": "pybullet", "seed": seed, "parameters": {}}
     w = EpisodeWriter(path, meta)
     x0 = 0.5 + 0.02 * rng.standard_normal()
-    from fp_adapter.hybrid_controller import MotionForceCommand
+    from fp_adapter.runtime.hybrid_controller import MotionForceCommand
 
     for i in range(int(duration * 1000) + 1):
         t = i / 1000.0
@@ -304,7 +304,7 @@ def test_zero_force_ablation_is_positive_with_a_force_pathway_and_zero_without(
 
 # -- the simulator's wrench history and the plug-in under wrap ------------------------------------
 def test_sim_observation_carries_the_1khz_wrench_history():
-    from fp_adapter.builtin_plugins import make_sim_robot
+    from fp_adapter.plugins.builtin import make_sim_robot
 
     robot = make_sim_robot("push-and-flip", image_size=32)
     try:
@@ -336,7 +336,7 @@ def test_force_plugin_files_run_under_wrap(checkpoints, capsys):
 
 
 def test_zero_force_evaluations_are_filed_apart():
-    from fp_adapter.evaluation import REFERENCE_POLICIES, EvalSpec, result_name
+    from fp_adapter.evaluation.eval_runs import REFERENCE_POLICIES, EvalSpec, result_name
 
     assert REFERENCE_POLICIES["foar-global"].is_file()
     assert REFERENCE_POLICIES["vision-force-global"].is_file()

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from fp_adapter.frame_baselines import (
+from fp_adapter.frames.frame_baselines import (
     FRAME_RECOVERY,
     FrameParams,
     PatchSignals,
@@ -15,7 +15,7 @@ from fp_adapter.frame_baselines import (
     recover_frames,
     super_fibonacci_quaternions,
 )
-from fp_adapter.interaction_frame import (
+from fp_adapter.frames.interaction_frame import (
     DISSIPATIVE,
     FUSED,
     OPTIMISED,

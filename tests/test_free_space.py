@@ -5,13 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fp_adapter.free_space import (
+from fp_adapter.runtime.free_space import (
     CONTACT_N,
     WINDOW_S,
     engaged_without_contact_s,
     free_space_engagements,
 )
-from fp_adapter.router import DEFAULT_CONTACT_GATE_N
+from fp_adapter.runtime.router import DEFAULT_CONTACT_GATE_N
 
 DT = 0.02
 T = np.arange(150) * DT  # 3 s at 50 Hz

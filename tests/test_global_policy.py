@@ -10,8 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from fp_adapter.action_chunk import ActionChunk, ChunkError
-from fp_adapter.global_policy import (
+from fp_adapter.plugins.global_policy import (
     DERIVED_PHI_DIM,
     CallableAdapter,
     InferClientAdapter,
@@ -27,9 +26,10 @@ from fp_adapter.global_policy import (
     to_action_chunk,
     validate_policy,
 )
-from fp_adapter.hookspecs import hookimpl
-from fp_adapter.plugin_manager import PluginError
-from fp_adapter.scheduler import Observation
+from fp_adapter.plugins.hookspecs import hookimpl
+from fp_adapter.plugins.manager import PluginError
+from fp_adapter.runtime.action_chunk import ActionChunk, ChunkError
+from fp_adapter.runtime.scheduler import Observation
 
 POSE = np.array([0.5, 0.0, 0.2, 0.0, 1.0, 0.0, 0.0])  # tool pointing down
 
@@ -246,7 +246,7 @@ def test_shapes_are_told_from_helpers_classes_and_decorators():
 def test_discovery_in_a_module_and_selection():
     mod = types.ModuleType("user_mod")
     exec("import numpy as np\n"
-         "from fp_adapter.hookspecs import hookimpl\n"
+         "from fp_adapter.plugins.hookspecs import hookimpl\n"
          "def helper(a, b):\n    return a\n"
          "def _private(obs):\n    return None\n"
          "def policy(obs):\n    '''Hold still.'''\n"
@@ -262,7 +262,7 @@ def test_discovery_in_a_module_and_selection():
 
 
 def test_validate_policy_accepts_a_good_policy_and_reports_its_chunk(monkeypatch):
-    import fp_adapter.global_policy as gp
+    import fp_adapter.plugins.global_policy as gp
 
     clock = types.SimpleNamespace(now=100.0)  # a fake perf_counter the policy advances
     monkeypatch.setattr(gp, "time", types.SimpleNamespace(perf_counter=lambda: clock.now))

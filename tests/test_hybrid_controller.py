@@ -7,14 +7,14 @@ import math
 import numpy as np
 import pytest
 
-from fp_adapter import hybrid_controller as hc
-from fp_adapter.hybrid_controller import (
+from fp_adapter.runtime import hybrid_controller as hc
+from fp_adapter.runtime.hybrid_controller import (
     CommandRejected,
     ControllerFault,
     HybridForcePositionController,
     MotionForceCommand,
 )
-from fp_adapter.robot_model import RobotModel
+from fp_adapter.runtime.robot_model import RobotModel
 from fp_adapter.spatial import (
     axis_angle_to_matrix,
     matrix_to_quat,

@@ -11,7 +11,7 @@ import math
 import numpy as np
 import pytest
 
-from fp_adapter.interaction_frame import (
+from fp_adapter.frames.interaction_frame import (
     DISSIPATIVE,
     MOTION_REFERENCE,
     NO_SOURCE,

@@ -13,9 +13,9 @@ import numpy as np
 import pluggy
 import pytest
 
-from fp_adapter import hookspecs, power_source
-from fp_adapter.demonstrations import load_episode, load_labels
-from fp_adapter.labelling import (
+from fp_adapter.data.demonstrations import load_episode, load_labels
+from fp_adapter.frames import power_source
+from fp_adapter.frames.labelling import (
     LabelParams,
     _window,
     dumps,
@@ -26,10 +26,11 @@ from fp_adapter.labelling import (
     phases_at,
     plot_frames,
 )
+from fp_adapter.frames.power_source import FALLBACK_SOURCE, classify_phases
+from fp_adapter.frames.task_modes import TABLE_I
 from fp_adapter.methods import FRAME_METHODS
-from fp_adapter.power_source import FALLBACK_SOURCE, classify_phases
+from fp_adapter.plugins import hookspecs
 from fp_adapter.spatial import matrices_to_rot6d, quats_to_matrices
-from fp_adapter.task_modes import TABLE_I
 
 
 # -- the patch grid --------------------------------------------------------------------------------
@@ -75,7 +76,7 @@ def test_gt_power_split_puts_friction_on_the_motion_axes_and_compliance_on_the_f
     """Against a known frame: scraping (f = F n + mu F s, v = V s) has all its power on the
     position-controlled axes (dissipative); pressing into a compliant face (v = d n) on z
     (structural); for an insertion kind both lateral axes are force-controlled."""
-    from fp_adapter.labelling import _gt_power_split
+    from fp_adapter.frames.labelling import _gt_power_split
 
     R = np.eye(3)[None].repeat(3, axis=0)  # x = s, y, z = n
     f = np.array([[12.0, 0.0, 40.0], [0.0, 0.0, 25.0], [70.0, 2.0, 0.0]])
@@ -89,7 +90,7 @@ def test_gt_power_split_puts_friction_on_the_motion_axes_and_compliance_on_the_f
 def fresh_pm(*plugins) -> pluggy.PluginManager:
     pm = pluggy.PluginManager(hookspecs.PROJECT)
     pm.add_hookspecs(hookspecs)
-    pm.register(power_source, name="fp_adapter.power_source")
+    pm.register(power_source, name="fp_adapter.frames.power_source")
     for i, p in enumerate(plugins):
         pm.register(p, name=f"test-{i}")
     return pm
@@ -137,11 +138,11 @@ def test_an_invalid_answer_is_an_error_naming_the_phase():
 
 
 def test_the_default_is_a_registered_builtin():
-    from fp_adapter.plugin_manager import BUILTIN_PLUGINS, get_plugin_manager
+    from fp_adapter.plugins.manager import BUILTIN_PLUGINS, get_plugin_manager
 
-    assert "fp_adapter.power_source" in BUILTIN_PLUGINS
+    assert "fp_adapter.frames.power_source" in BUILTIN_PLUGINS
     impls = get_plugin_manager().hook.fp_classify_power_source.get_hookimpls()
-    assert any(i.plugin_name == "fp_adapter.power_source" and i.trylast for i in impls)
+    assert any(i.plugin_name == "fp_adapter.frames.power_source" and i.trylast for i in impls)
 
 
 # -- round trip on two tiny demos ----------------------------------------------------------------------
@@ -328,7 +329,7 @@ def test_relabelling_replaces_broken_labels(demos, tmp_path):
 
     import h5py
 
-    from fp_adapter.demonstrations import DemoFormatError
+    from fp_adapter.data.demonstrations import DemoFormatError
 
     path = tmp_path / "episode_000000.h5"
     shutil.copy(sorted(demos.glob("episode_*.h5"))[0], path)

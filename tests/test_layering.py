@@ -17,15 +17,24 @@ ROOT = Path(__file__).resolve().parents[1]
 PKG = ROOT / "fp_adapter"
 
 #: Modules that may reach sims, and why. Everything else in fp_adapter must not.
+#: Keyed by the dotted module name inside fp_adapter (``plugins.builtin`` is
+#: ``fp_adapter/plugins/builtin.py``; a package by its name, ``cli`` is ``fp_adapter/cli/__init__.py``).
 SIM_FACING = {
-    "builtin_plugins": "the built-in plug-in: registers sims' backends, tasks and the sim robot",
+    "plugins.builtin": "the built-in plug-in: registers sims' backends, tasks and the sim robot",
     "cli": "sim-only commands (collect, tasks)",
-    "benchmarks": "benchmarks of the simulated controller",
-    "scheduler_replay": "replays a scheduler trace on a simulated backend",
-    "evaluation": "the eval workers over the run builder",
-    "run_spec": "the run builder: scripted pushes (sims.env.Disturbance), the video camera",
-    "plugin_manager": "validates task registrations against sims' Task base class",
+    "evaluation.benchmarks": "benchmarks of the simulated controller",
+    "evaluation.scheduler_replay": "replays a scheduler trace on a simulated backend",
+    "evaluation.eval_runs": "the eval workers over the run builder",
+    "evaluation.run_spec": "the run builder: scripted pushes (sims.env.Disturbance), the video camera",
+    "plugins.manager": "validates task registrations against sims' Task base class",
 }
+
+
+def module_name(path: Path) -> str:
+    """The dotted name of ``path`` inside fp_adapter: ``runtime/scheduler.py`` is
+    ``runtime.scheduler``, ``cli/__init__.py`` is ``cli``."""
+    parts = path.relative_to(PKG).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
 
 
 def sims_imports(path: Path) -> list[tuple[int, str]]:
@@ -48,19 +57,20 @@ def test_the_check_sees_imports_at_any_depth(tmp_path):
     assert sims_imports(f) == [(4, "sims.env"), (5, "sims.tasks")]
 
 
-RUNTIME = sorted(p for p in PKG.rglob("*.py") if p.relative_to(PKG).with_suffix("").as_posix()
-                 .replace("/", ".") not in SIM_FACING)
+RUNTIME = sorted(p for p in PKG.rglob("*.py") if module_name(p) not in SIM_FACING)
 
 
 @pytest.mark.parametrize("path", RUNTIME, ids=lambda p: str(p.relative_to(ROOT)))
 def test_runtime_modules_do_not_import_sims(path):
     assert not sims_imports(path), (f"{path.relative_to(ROOT)} imports sims at "
                                     f"{sims_imports(path)}: reach a simulator through the "
-                                    f"plug-in registry (fp_adapter.builtin_plugins)")
+                                    f"plug-in registry (fp_adapter.plugins.builtin)")
 
 
 def test_the_control_loop_is_among_the_checked_modules():
-    names = {p.stem for p in RUNTIME}
-    assert {"rollout", "robot_interface", "scheduler", "hybrid_controller", "socket_robot",
-            "robot_wire", "contact_limits"} <= names
-    assert set(SIM_FACING) <= {p.stem for p in PKG.rglob("*.py")}, "an allow-list entry is stale"
+    names = {module_name(p) for p in RUNTIME}
+    assert {"evaluation.rollout", "runtime.robot_interface", "runtime.scheduler",
+            "runtime.hybrid_controller", "runtime.socket_robot", "runtime.robot_wire",
+            "runtime.contact_limits"} <= names
+    assert set(SIM_FACING) <= {module_name(p) for p in PKG.rglob("*.py")}, \
+        "an allow-list entry is stale"

@@ -10,9 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fp_adapter import demonstrations as dm
-from fp_adapter.hybrid_controller import MotionForceCommand
-from fp_adapter.lerobot_export import (
+from fp_adapter.data import demonstrations as dm
+from fp_adapter.data.lerobot_export import (
     ACTION_KEY,
     ENV_KEY,
     QUAT_REFERENCE,
@@ -23,6 +22,7 @@ from fp_adapter.lerobot_export import (
     hemisphere,
     image_key,
 )
+from fp_adapter.runtime.hybrid_controller import MotionForceCommand
 from fp_adapter.spatial import axis_angle_to_matrix, matrix_to_quat
 
 DURATION = 1.6  # s

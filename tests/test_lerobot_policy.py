@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 import torch
 
-from fp_adapter.lerobot_export import ENV_KEY, STATE_KEY, image_key
-from fp_adapter.lerobot_policy import LeRobotCheckpointAdapter, chunk_from_actions
-from fp_adapter.serve import sample_observation
+from fp_adapter.data.lerobot_export import ENV_KEY, STATE_KEY, image_key
+from fp_adapter.serving.lerobot_policy import LeRobotCheckpointAdapter, chunk_from_actions
+from fp_adapter.serving.serve import sample_observation
 
 
 class FakeACT(torch.nn.Module):
@@ -92,8 +92,8 @@ def test_checkpoint_adapter_maps_observation_and_actions(fake_lerobot, capsys):
 
 
 def test_policy_spec_reaches_the_adapter_through_find_policy(fake_lerobot):
-    from fp_adapter.global_policy import PolicyContext
-    from fp_adapter.wrap import find_policy
+    from fp_adapter.evaluation.wrap import find_policy
+    from fp_adapter.plugins.global_policy import PolicyContext
 
     cand, module, info = find_policy(None, f"lerobot:{fake_lerobot}", None)
     assert module is None and info is None and cand.kind == "spec"
@@ -104,7 +104,7 @@ def test_policy_spec_reaches_the_adapter_through_find_policy(fake_lerobot):
 
 def test_chunk_from_actions_refuses_what_it_cannot_fix():
     obs = sample_observation(16)
-    from fp_adapter.action_chunk import ChunkError
+    from fp_adapter.runtime.action_chunk import ChunkError
 
     with pytest.raises(ChunkError, match=r"shape \(3, 6\)"):
         chunk_from_actions(np.zeros((3, 6)), obs, 0.1)

@@ -15,10 +15,8 @@ import numpy as np
 import pytest
 import torch
 
-from fp_adapter import demonstrations as dm
-from fp_adapter.global_policy import derive_phi
-from fp_adapter.hybrid_controller import MotionForceCommand
-from fp_adapter.local_checkpoint import (
+from fp_adapter.data import demonstrations as dm
+from fp_adapter.learning.local_checkpoint import (
     CONFIG_FILE,
     WEIGHTS_FILE,
     CheckpointError,
@@ -27,7 +25,7 @@ from fp_adapter.local_checkpoint import (
     save_checkpoint,
     tensors_to_bytes,
 )
-from fp_adapter.local_dataset import (
+from fp_adapter.learning.local_dataset import (
     DerivedPhi,
     PolicyPhi,
     PoseStream,
@@ -40,15 +38,18 @@ from fp_adapter.local_dataset import (
     proprio_features,
     split_episodes,
 )
-from fp_adapter.local_inference import LocalForcePolicy, fold_batchnorm
-from fp_adapter.local_policy import (
+from fp_adapter.learning.local_inference import LocalForcePolicy, fold_batchnorm
+from fp_adapter.learning.local_network import (
     LocalPolicyConfig,
     LocalPolicyNet,
     LossWeights,
     local_policy_losses,
     rot6d_to_matrix,
 )
-from fp_adapter.scheduler import LocalAction, Observation
+from fp_adapter.learning.training import TrainConfig, evaluate, train
+from fp_adapter.plugins.global_policy import derive_phi
+from fp_adapter.runtime.hybrid_controller import MotionForceCommand
+from fp_adapter.runtime.scheduler import LocalAction, Observation
 from fp_adapter.spatial import (
     axis_angle_to_matrix,
     frame_with_z,
@@ -56,7 +57,6 @@ from fp_adapter.spatial import (
     matrix_to_quat,
     quat_to_matrix,
 )
-from fp_adapter.training import TrainConfig, evaluate, train
 
 TINY = LocalPolicyConfig(image_size=16, widths=(4, 8, 8, 8), embed_dim=16, history=8, horizon=4,
                          gru_hidden=16, head_hidden=(16, 8), mip_hidden=32,
@@ -208,7 +208,7 @@ def test_derived_phi_is_the_adapters_derive_phi_of_the_demo_path(episodes):
     assert phi.shape == (len(ep.cameras["global"]), DerivedPhi().dim)
     j = 9
     obs = episode_observation(ep, frames, float(tj[j]))
-    from fp_adapter.action_chunk import ActionChunk
+    from fp_adapter.runtime.action_chunk import ActionChunk
 
     ct = tj[j] + 0.1 * np.arange(10)
     chunk = ActionChunk(t=ct, poses=np.stack([_tcp(min(c, ep.state.t[-1])) for c in ct]),
@@ -217,7 +217,7 @@ def test_derived_phi_is_the_adapters_derive_phi_of_the_demo_path(episodes):
 
 
 def test_policy_phi_runs_the_frozen_policy_per_global_frame(episodes):
-    from fp_adapter.action_chunk import ActionChunk
+    from fp_adapter.runtime.action_chunk import ActionChunk
 
     calls = []
 
@@ -453,7 +453,7 @@ def test_train_writes_a_complete_checkpoint_and_is_deterministic(episodes, train
 
 def test_resume_continues_to_the_same_weights(episodes, trained, tmp_path, monkeypatch):
     full = trained[0]
-    import fp_adapter.training as tr
+    import fp_adapter.learning.training as tr
 
     real = tr.plot_curves
 
@@ -546,7 +546,7 @@ def test_folded_batchnorm_matches(dataset):
 
 
 def test_bench_local_policy_keys(dataset, tmp_path):
-    from fp_adapter.benchmarks import bench_local_policy
+    from fp_adapter.evaluation.benchmarks import bench_local_policy
 
     _save(dataset, tmp_path / "ck")
     r = bench_local_policy(str(tmp_path / "ck"), steps=60, warmup=5, threads=1)
@@ -557,7 +557,7 @@ def test_bench_local_policy_keys(dataset, tmp_path):
 
 
 def test_scheduler_accepts_the_policys_output(dataset, episodes):
-    from fp_adapter.scheduler import Scheduler
+    from fp_adapter.runtime.scheduler import Scheduler
 
     ep = dm.load_episode(dm.list_episodes(episodes)[0])
     frames = episode_frames(ep)
@@ -577,7 +577,7 @@ def test_scheduler_accepts_the_policys_output(dataset, episodes):
 
 # -- robustness of the inputs ------------------------------------------------------------------
 def test_force_scale_scales_only_the_force_history(dataset):
-    from fp_adapter.local_dataset import FORCE_COLUMNS
+    from fp_adapter.learning.local_dataset import FORCE_COLUMNS
 
     items = np.linspace(0, len(dataset) - 1, 12).astype(int)
     plain = dataset.batch(items, np.random.default_rng(3))
@@ -600,8 +600,8 @@ def test_force_scale_scales_only_the_force_history(dataset):
 
 
 def test_input_std_floors_are_physical_and_inputs_saturate(dataset):
-    from fp_adapter.local_dataset import PHI_STD_FLOOR, PROPRIO_FEATURES, PROPRIO_STD_FLOOR
-    from fp_adapter.local_policy import INPUT_CLIP
+    from fp_adapter.learning.local_dataset import PHI_STD_FLOOR, PROPRIO_FEATURES, PROPRIO_STD_FLOOR
+    from fp_adapter.learning.local_network import INPUT_CLIP
 
     stats = compute_stats(dataset)
     std = stats["proprio"][1]

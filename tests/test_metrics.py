@@ -7,7 +7,14 @@ import math
 import numpy as np
 import pytest
 
-from fp_adapter.metrics import block_average, force_jerk, motion_jerk, rms, sparc, uniform_rate
+from fp_adapter.evaluation.metrics import (
+    block_average,
+    force_jerk,
+    motion_jerk,
+    rms,
+    sparc,
+    uniform_rate,
+)
 
 
 def test_sparc_matches_the_published_reference_value():

@@ -1,5 +1,5 @@
-"""Closed-loop model selection (``fp_adapter.model_selection``, ``--select-every``): the ranking
-rule, the seed-range checks, candidates of both trainers, installing the chosen one (its files
+"""Closed-loop model selection (``fp_adapter.learning.model_selection``, ``--select-every``): the
+ranking rule, the seed-range checks, candidates of both trainers, installing the chosen one (its files
 become OUT and load with the normal loaders) and resuming after a selection. The evaluations are
 canned (a fake ``run_eval``) except in the end-to-end tests, which run real trials (``slow``)."""
 
@@ -17,11 +17,16 @@ import torch
 from test_local_policy import TINY, write_labelled_episode
 from test_vision_policy import SIZE, _tiny_demo
 
-from fp_adapter import evaluation
 from fp_adapter.cli import main
-from fp_adapter.demonstrations import episode_filename
-from fp_adapter.local_checkpoint import CONFIG_FILE, WEIGHTS_FILE, CheckpointError, load_checkpoint
-from fp_adapter.model_selection import (
+from fp_adapter.data.demonstrations import episode_filename
+from fp_adapter.evaluation import eval_runs
+from fp_adapter.learning.local_checkpoint import (
+    CONFIG_FILE,
+    WEIGHTS_FILE,
+    CheckpointError,
+    load_checkpoint,
+)
+from fp_adapter.learning.model_selection import (
     SELECTION_FILE,
     SelectionSpec,
     candidate_dir,
@@ -34,9 +39,9 @@ from fp_adapter.model_selection import (
     score,
     select_checkpoint,
 )
-from fp_adapter.training import TrainConfig, train
-from fp_adapter.vision_policy import TrainSettings, train_vision_policy
-from fp_adapter.vision_policy import load_checkpoint as load_vision
+from fp_adapter.learning.training import TrainConfig, train
+from fp_adapter.learning.vision_policy import TrainSettings, train_vision_policy
+from fp_adapter.learning.vision_policy import load_checkpoint as load_vision
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -199,7 +204,7 @@ def test_the_chosen_local_candidate_becomes_out_and_resume_continues_the_last_ep
     shutil.copytree(out, ref, ignore=shutil.ignore_patterns("candidates"))
     fake = FakeEval({2: [{"a": 1.0, "b": 1.0}, {"a": 1.0, "b": 0.0}],
                      3: [{"a": 1.0, "b": 0.5}, {"a": 1.0, "b": 0.0}]})
-    monkeypatch.setattr(evaluation, "run_eval", fake)
+    monkeypatch.setattr(eval_runs, "run_eval", fake)
     spec = SelectionSpec(kind="local", every=2, trials=2, workers=3, seed=10100,
                          policy="scripted-privileged", options={"noise_mm": "1"})
     rec = select_checkpoint(out, spec, 3, "plug", progress=False)
@@ -271,7 +276,7 @@ def test_global_candidates_are_the_weights_at_their_epoch_and_the_choice_loads(
     assert rep["val_loss"] == round(min(curve), 5)
     fake = FakeEval({1: [{"push": 1.0, "flip": 0.0}], 2: [{"push": 0.5, "flip": 0.0}],
                      3: [{"push": 0.0, "flip": 0.0}]})
-    monkeypatch.setattr(evaluation, "run_eval", fake)
+    monkeypatch.setattr(eval_runs, "run_eval", fake)
     spec = SelectionSpec(kind="global", every=1, trials=1, method="global+scheduler")
     rec = select_checkpoint(out, spec, 3, "push-and-flip", progress=False)
     assert [s.method for s in fake.specs] == ["global+scheduler"] * 3
@@ -284,7 +289,7 @@ def test_global_candidates_are_the_weights_at_their_epoch_and_the_choice_loads(
 
 def test_train_global_command_with_selection(vision_demos, tmp_path, monkeypatch, capsys):
     fake = FakeEval({1: [{"push": 1.0, "flip": 0.0}] * 2, 2: [{"push": 1.0, "flip": 0.5}] * 2})
-    monkeypatch.setattr(evaluation, "run_eval", fake)
+    monkeypatch.setattr(eval_runs, "run_eval", fake)
     out = tmp_path / "c"
     assert main(["train-global", str(vision_demos), "--out", str(out), "--epochs", "2",
                  "--horizon", "3", "--image-size", str(SIZE), "--threads", "1",

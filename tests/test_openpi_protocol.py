@@ -10,15 +10,15 @@ import pytest
 pytest.importorskip("msgpack", reason="needs the extra: pip install 'fp-adapter[serve]'")
 pytest.importorskip("websockets", reason="needs the extra: pip install 'fp-adapter[serve]'")
 
-from fp_adapter.global_policy import adapt, to_action_chunk  # noqa: E402
-from fp_adapter.openpi_protocol import (  # noqa: E402
+from fp_adapter.plugins.global_policy import adapt, to_action_chunk  # noqa: E402
+from fp_adapter.serving.openpi_protocol import (  # noqa: E402
     OpenPIClient,
     OpenPIClientAdapter,
     packb,
     round_trip_latency,
     unpackb,
 )
-from fp_adapter.serve import PolicyServer, sample_observation  # noqa: E402
+from fp_adapter.serving.serve import PolicyServer, sample_observation  # noqa: E402
 
 
 class Rise:
@@ -88,7 +88,7 @@ def test_served_policy_answers_our_client_with_a_normalised_chunk(server):
 
 
 def test_ws_adapter_is_a_global_policy_with_the_servers_attributes(server):
-    from fp_adapter.scheduler import Observation
+    from fp_adapter.runtime.scheduler import Observation
 
     ad = OpenPIClientAdapter(server.uri)
     assert ad.cameras == ("global",) and ad.image_size == 64 and ad.action_dt == 0.1

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from fp_adapter.planning import (
+from fp_adapter.runtime.planning import (
     LinearInterpolator,
     PlannerLimits,
     RuckigPlanner,

@@ -16,10 +16,10 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from fp_adapter import hookspecs
-from fp_adapter import plugin_manager as pmod
 from fp_adapter.cli import cli, main
-from fp_adapter.plugin_manager import (
+from fp_adapter.plugins import hookspecs
+from fp_adapter.plugins import manager as pmod
+from fp_adapter.plugins.manager import (
     PluginError,
     check_pending,
     list_plugins,
@@ -40,7 +40,7 @@ FAKE_PLUGIN = '''
 import click
 import numpy as np
 
-from fp_adapter.hookspecs import hookimpl
+from fp_adapter.plugins.hookspecs import hookimpl
 from sims.tasks.push_and_flip import PushAndFlip
 
 __version__ = "1.2.3"
@@ -62,7 +62,7 @@ class FakeArm:
         self.sent = []
 
     def read(self):
-        from fp_adapter.robot_interface import RobotReading
+        from fp_adapter.runtime.robot_interface import RobotReading
         return RobotReading(0.0, np.array([0.5, 0, 0.2, 0, 1, 0, 0.0]), np.zeros(6), np.zeros(6))
 
     def send(self, cmd):
@@ -228,12 +228,12 @@ def test_hook_fp_register_tasks(installed, capsys):
 
 
 def test_hook_fp_register_robots(installed):
-    from fp_adapter.hybrid_controller import MotionForceCommand
-    from fp_adapter.robot_interface import RobotInterface, SimRobot
+    from fp_adapter.runtime.hybrid_controller import MotionForceCommand
+    from fp_adapter.runtime.robot_interface import RobotInterface, SimRobot
 
     pm = make_plugin_manager()
     regs = registrations("robots", pm)
-    assert regs["sim"].plugin == "fp_adapter.builtin_plugins" and regs["fake-arm"].plugin == "fake"
+    assert regs["sim"].plugin == "fp_adapter.plugins.builtin" and regs["fake-arm"].plugin == "fake"
     arm = make_from_registry("robots", "fake-arm", pm, host="10.0.0.2")
     assert isinstance(arm, RobotInterface) and arm.options == {"host": "10.0.0.2"}
     sim = make_from_registry("robots", "sim", pm, task="push-and-flip", image_size=32)
@@ -264,7 +264,7 @@ def test_hook_fp_classify_power_source(tmp_path, fresh):
     assert builtin == "structural", "the built-in reads the task's prior"
     f = tmp_path / "vlm_stub.py"
     f.write_text(textwrap.dedent('''
-        from fp_adapter.hookspecs import hookimpl
+        from fp_adapter.plugins.hookspecs import hookimpl
         SEEN = []
 
         @hookimpl
@@ -301,7 +301,7 @@ def test_hook_fp_register_commands(installed, capsys):
 def test_builtins_load_without_autoload_and_list_their_hooks(fresh):
     pm = make_plugin_manager(autoload=False)
     rows = {p["name"]: p for p in list_plugins(pm)}
-    b = rows["fp_adapter.builtin_plugins"]
+    b = rows["fp_adapter.plugins.builtin"]
     assert b["origin"] == "built-in" and b["version"]
     assert b["hooks"] == ["fp_register_backends", "fp_register_robots", "fp_register_tasks"]
     for name in pmod.BUILTIN_PLUGINS:
@@ -326,7 +326,7 @@ def test_entry_point_file_and_builtin_origins_in_plugins_json(installed, tmp_pat
          "fp_register_robots", "fp_register_tasks"])
     assert rows["my_policy_file"]["origin"] == "file" and rows["my_policy_file"]["version"] == "0.4"
     assert rows["my_policy_file"]["path"] == str(f.resolve())
-    assert rows["fp_adapter.builtin_plugins"]["origin"] == "built-in"
+    assert rows["fp_adapter.plugins.builtin"]["origin"] == "built-in"
     assert rep["registered"]["global_policies"]["ep-hold"]["plugin"] == "fake"
     assert main(["plugins"]) == 0
     text = capsys.readouterr().out
@@ -336,16 +336,16 @@ def test_entry_point_file_and_builtin_origins_in_plugins_json(installed, tmp_pat
 def test_disable_autoload_skips_entry_points(installed, monkeypatch):
     monkeypatch.setenv(pmod.ENV_DISABLE_AUTOLOAD, "1")
     names = {p["name"] for p in list_plugins(make_plugin_manager())}
-    assert "fake" not in names and "fp_adapter.builtin_plugins" in names
+    assert "fake" not in names and "fp_adapter.plugins.builtin" in names
     monkeypatch.setenv(pmod.ENV_DISABLE_AUTOLOAD, "0")
     assert "fake" in {p["name"] for p in list_plugins(make_plugin_manager())}
 
 
 def test_block_plugins_by_name(installed, tmp_path, monkeypatch):
-    monkeypatch.setenv(pmod.ENV_BLOCK, "fake, fp_adapter.builtin_plugins")
+    monkeypatch.setenv(pmod.ENV_BLOCK, "fake, fp_adapter.plugins.builtin")
     pm = make_plugin_manager()
     names = {p["name"] for p in list_plugins(pm)}
-    assert "fake" not in names and "fp_adapter.builtin_plugins" not in names
+    assert "fake" not in names and "fp_adapter.plugins.builtin" not in names
     assert registrations("backends", pm) == {}
     f = tmp_path / "blocked_one.py"
     f.write_text("x = 1\n")
@@ -398,7 +398,7 @@ def test_check_pending_reports_unknown_hooks_and_bad_registrations(fresh):
 
     pm.register(Duplicate(), name="dup")
     with pytest.raises(PluginError, match="backend 'pybullet' is already registered by "
-                                          "fp_adapter.builtin_plugins"):
+                                          "fp_adapter.plugins.builtin"):
         check_pending(pm)
     pm.unregister(name="dup")
 

@@ -19,18 +19,18 @@ import numpy as np
 import pytest
 import torch
 
-from fp_adapter.action_chunk import ActionChunk
 from fp_adapter.cli import main
-from fp_adapter.global_policy import adapt, validate_policy
-from fp_adapter.local_checkpoint import save_checkpoint
-from fp_adapter.local_dataset import DerivedPhi
-from fp_adapter.local_policy import LocalPolicyConfig, LocalPolicyNet
-from fp_adapter.plugin_manager import PluginError
-from fp_adapter.robot_interface import SimRobot
-from fp_adapter.rollout import RolloutConfig, make_env, run_trial
-from fp_adapter.scheduler import Observation, Scheduler, SchedulerConfig, SimulatedRunner
-from fp_adapter.scheduler_replay import InconsistentChunkPolicy, ReferencePath
-from fp_adapter.seeds import TEST_SEED_START, overlap_warning
+from fp_adapter.data.seeds import TEST_SEED_START, overlap_warning
+from fp_adapter.evaluation.rollout import RolloutConfig, make_env, run_trial
+from fp_adapter.evaluation.scheduler_replay import InconsistentChunkPolicy, ReferencePath
+from fp_adapter.learning.local_checkpoint import save_checkpoint
+from fp_adapter.learning.local_dataset import DerivedPhi
+from fp_adapter.learning.local_network import LocalPolicyConfig, LocalPolicyNet
+from fp_adapter.plugins.global_policy import adapt, validate_policy
+from fp_adapter.plugins.manager import PluginError
+from fp_adapter.runtime.action_chunk import ActionChunk
+from fp_adapter.runtime.robot_interface import SimRobot
+from fp_adapter.runtime.scheduler import Observation, Scheduler, SchedulerConfig, SimulatedRunner
 
 ROOT = Path(__file__).resolve().parents[1]
 HOLD = ROOT / "tests" / "plugin_examples" / "hold.py"

@@ -7,7 +7,7 @@ import math
 
 import pytest
 
-from fp_adapter.report import (
+from fp_adapter.evaluation.report import (
     build_report,
     ci95,
     ci95_halfwidth,

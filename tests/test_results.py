@@ -1,6 +1,6 @@
-"""Typed results (fp_adapter.results) and the run spec (fp_adapter.run_spec): every shipped result
-loads and writes back its own keys, the shipped reports regenerate byte for byte, and bad input
-is an error naming the field or option."""
+"""Typed results (fp_adapter.evaluation.results) and the run spec (fp_adapter.evaluation.run_spec):
+every shipped result loads and writes back its own keys, the shipped reports regenerate byte for byte,
+and bad input is an error naming the field or option."""
 
 from __future__ import annotations
 
@@ -11,8 +11,8 @@ from pathlib import Path
 import pytest
 
 from fp_adapter.cli import main
-from fp_adapter.results import EvalResult, TrialResult
-from fp_adapter.run_spec import RunSpec
+from fp_adapter.evaluation.results import EvalResult, TrialResult
+from fp_adapter.evaluation.run_spec import RunSpec
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "docs" / "results"

@@ -1,7 +1,7 @@
 """A robot in another process drives a trial through the public Robot protocol.
 
 ``sims.robot_server`` serves a simulated task over the loopback protocol of
-``fp_adapter.robot_wire``; the ``socket`` robot (registered by the built-in plug-in) is its
+``fp_adapter.runtime.robot_wire``; the ``socket`` robot (registered by the built-in plug-in) is its
 client. In stepped mode a trial over the socket must be the same, bit for bit, as the same trial
 on ``SimRobot`` in this process; in realtime mode the server ticks at 1 kHz on its own clock and
 the scheduler runs with the threaded runner.
@@ -14,11 +14,12 @@ import socket
 import numpy as np
 import pytest
 
-from fp_adapter.action_chunk import ActionChunk
-from fp_adapter.hybrid_controller import CommandRejected, MotionForceCommand
-from fp_adapter.plugin_manager import make_from_registry
-from fp_adapter.robot_interface import RobotInterface, evaluator_of
-from fp_adapter.robot_wire import (
+from fp_adapter.evaluation.rollout import RolloutConfig, make_robot, run_trial
+from fp_adapter.plugins.manager import make_from_registry
+from fp_adapter.runtime.action_chunk import ActionChunk
+from fp_adapter.runtime.hybrid_controller import CommandRejected, MotionForceCommand
+from fp_adapter.runtime.robot_interface import RobotInterface, evaluator_of
+from fp_adapter.runtime.robot_wire import (
     Message,
     WireError,
     command_arrays,
@@ -26,8 +27,7 @@ from fp_adapter.robot_wire import (
     encode,
     recv_message,
 )
-from fp_adapter.rollout import RolloutConfig, make_robot, run_trial
-from fp_adapter.socket_robot import spawn_sim_server
+from fp_adapter.runtime.socket_robot import spawn_sim_server
 
 LIMITS = {"stiffness": (3000.0,) * 3 + (200.0,) * 3,
           "max_contact_wrench": (50.0,) * 3 + (10.0,) * 3, "max_force_axis_speed": (0.05, 0.5)}

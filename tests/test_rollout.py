@@ -5,10 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fp_adapter.action_chunk import ActionChunk
-from fp_adapter.hookspecs import hookimpl
-from fp_adapter.plugin_manager import PluginInfo, make_plugin_manager
-from fp_adapter.rollout import (
+from fp_adapter.evaluation.rollout import (
     METHOD,
     PrivilegedFeed,
     RolloutConfig,
@@ -17,6 +14,9 @@ from fp_adapter.rollout import (
     resolve_task,
     summarize,
 )
+from fp_adapter.plugins.hookspecs import hookimpl
+from fp_adapter.plugins.manager import PluginInfo, make_plugin_manager
+from fp_adapter.runtime.action_chunk import ActionChunk
 
 
 class Recorder:
@@ -145,7 +145,7 @@ def test_plugin_backend_env_matches_the_built_in_reset():
 
 
 def test_summary_averages_a_metric_over_the_trials_that_have_it():
-    from fp_adapter.rollout import RolloutConfig, summarize
+    from fp_adapter.evaluation.rollout import RolloutConfig, summarize
 
     base = {"stages": {"contact": 1.0}, "success": True, "sim_s": 1.0, "wall_s": 1.0,
             "max_contact_force_n": 3.0, "controller_fault": None, "command_rejections": 0,

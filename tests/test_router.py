@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fp_adapter.router import GLOBAL, LOCAL, Router, RouterConfig
+from fp_adapter.runtime.router import GLOBAL, LOCAL, Router, RouterConfig
 
 DT = 0.02
 Z = np.array([0, 0, 1, 0, 0, 0], dtype=float)
@@ -83,7 +83,7 @@ def test_config_is_validated():
 
 
 def test_contact_gate_blocks_engagement_without_contact_and_releases_on_loss():
-    from fp_adapter.router import Router, RouterConfig
+    from fp_adapter.runtime.router import Router, RouterConfig
 
     r = Router(RouterConfig(engage_s=0.0, release_s=0.1, contact_gate_n=1.0))
     on = np.array([0, 0, 0.9, 0, 0, 0])
@@ -98,7 +98,7 @@ def test_contact_gate_blocks_engagement_without_contact_and_releases_on_loss():
 
 
 def test_named_routers():
-    from fp_adapter.router import DEFAULT_CONTACT_GATE_N, DEFAULT_ROUTER, ROUTERS, router_config
+    from fp_adapter.runtime.router import DEFAULT_CONTACT_GATE_N, DEFAULT_ROUTER, ROUTERS, router_config
 
     assert ROUTERS == ("contact-gated", "paper") and DEFAULT_ROUTER == "contact-gated"
     gated = router_config()
@@ -116,7 +116,7 @@ def test_named_routers():
 def test_gated_touch_down_engages_once_contact_has_lasted_engage_s():
     # The mask fires 0.3 s before touch-down (position control carries the tool down meanwhile);
     # contact at t = 0.3 s; force control starts engage_s later, not before.
-    from fp_adapter.router import router_config
+    from fp_adapter.runtime.router import router_config
 
     r = Router(router_config(engage_s=0.2, release_s=0.5))
     t = np.arange(40) * DT

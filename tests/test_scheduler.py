@@ -9,18 +9,18 @@ import time
 import numpy as np
 import pytest
 
-from fp_adapter.action_chunk import ActionChunk
-from fp_adapter.chunk_merging import MERGERS
-from fp_adapter.hybrid_controller import MotionForceCommand
-from fp_adapter.router import RouterConfig
-from fp_adapter.scheduler import (
+from fp_adapter.evaluation.scheduler_replay import InconsistentChunkPolicy, ReferencePath, run_replay
+from fp_adapter.runtime.action_chunk import ActionChunk
+from fp_adapter.runtime.chunk_merging import MERGERS
+from fp_adapter.runtime.hybrid_controller import MotionForceCommand
+from fp_adapter.runtime.router import RouterConfig
+from fp_adapter.runtime.scheduler import (
     LocalAction,
     Scheduler,
     SchedulerConfig,
     SimulatedRunner,
     ThreadedRunner,
 )
-from fp_adapter.scheduler_replay import InconsistentChunkPolicy, ReferencePath, run_replay
 from fp_adapter.spatial import matrix_to_quat
 
 DOWN_Q = matrix_to_quat(np.diag([1.0, -1.0, -1.0]))

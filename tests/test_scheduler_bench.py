@@ -6,8 +6,8 @@ import importlib.util
 
 import pytest
 
-from fp_adapter.benchmarks import bench_dtw, bench_scheduler
-from fp_adapter.scheduler_replay import REPLAY_MODES
+from fp_adapter.evaluation.benchmarks import bench_dtw, bench_scheduler
+from fp_adapter.evaluation.scheduler_replay import REPLAY_MODES
 
 HAVE_DTAI = importlib.util.find_spec("dtaidistance") is not None
 

@@ -14,7 +14,7 @@ import numpy as np
 import pybullet as pb
 import pytest
 
-from fp_adapter.robot_model import RobotModel
+from fp_adapter.runtime.robot_model import RobotModel
 from sims.env import TaskEnv
 from sims.experts.scrape import MAX_RETRIES, ScrapeExpert, blade_rotation
 from sims.robot import HOME_Q, SCRAPER

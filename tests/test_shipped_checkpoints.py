@@ -49,7 +49,7 @@ def test_every_shipped_local_policy_has_its_global_policy_and_a_documented_row()
 @pytest.mark.slow
 @pytest.mark.parametrize("task", sorted(DOCUMENTED))
 def test_shipped_pair_reaches_its_documented_success(task):
-    from fp_adapter.evaluation import EvalSpec, run_eval
+    from fp_adapter.evaluation.eval_runs import EvalSpec, run_eval
 
     local = CHECKPOINTS / f"local_force_{task}"
     if not local.is_dir():

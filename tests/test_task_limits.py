@@ -6,15 +6,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fp_adapter.hybrid_controller import (
+from fp_adapter.evaluation.rollout import RolloutConfig, resolve_contact_limits, run_trial
+from fp_adapter.runtime.hybrid_controller import (
     DEFAULT_MAX_CONTACT_WRENCH,
     DEFAULT_STIFFNESS,
     ControllerLimits,
     ControllerSettings,
     MotionForceCommand,
 )
-from fp_adapter.robot_interface import SimRobot
-from fp_adapter.rollout import RolloutConfig, resolve_contact_limits, run_trial
+from fp_adapter.runtime.robot_interface import SimRobot
 from sims.tasks import TASKS
 from sims.tasks.base import ContactLimits
 from sims.tasks.plug import Plug
@@ -109,14 +109,14 @@ class _Hold:
         pass
 
     def __call__(self, obs):
-        from fp_adapter.action_chunk import ActionChunk
+        from fp_adapter.runtime.action_chunk import ActionChunk
 
         return ActionChunk(t=obs.t + np.linspace(0.1, 1.0, 10),
                            poses=np.repeat(obs.tcp_pose[None], 10, axis=0), t_obs=obs.t)
 
 
 def _sent(task: str, **kw) -> tuple[dict, list[MotionForceCommand]]:
-    from fp_adapter.rollout import make_env
+    from fp_adapter.evaluation.rollout import make_env
 
     cmds: list[MotionForceCommand] = []
     cfg = RolloutConfig(task=task, image_size=16, cameras=("global",), max_duration_s=0.1,

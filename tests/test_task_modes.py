@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fp_adapter.demonstrations import TASK_MODES
-from fp_adapter.task_modes import (
+from fp_adapter.data.demonstrations import TASK_MODES
+from fp_adapter.frames.task_modes import (
     FREE,
     INSERTION,
     MODES,
@@ -100,7 +100,7 @@ def test_screw_drive_end_to_end_is_a_rotation_patch_with_force_control_on_z():
     """World signals of a screw drive (axial push along a random axis a, rotation about a, the
     advance of a 0.8 mm pitch): the recovered frame has z = a, and in it the patch is rotation
     with S = [0, 0, 1, 0, 0, 0] and the push as the reference force."""
-    from fp_adapter.interaction_frame import STRUCTURAL, recover_interaction_frame
+    from fp_adapter.frames.interaction_frame import STRUCTURAL, recover_interaction_frame
 
     rng = np.random.default_rng(9)
     a = rng.normal(size=3)

@@ -11,7 +11,7 @@ import math
 import numpy as np
 import pytest
 
-from fp_adapter.demonstrations import inspect_dir, list_episodes, load_episode
+from fp_adapter.data.demonstrations import inspect_dir, list_episodes, load_episode
 from sims.collect import collect
 from sims.env import TaskEnv
 from sims.experts import EXPERTS, make_expert
@@ -33,7 +33,7 @@ def run_expert(task_name: str, backend: str, seed: int, render: bool = False):
 
 # -- task names -----------------------------------------------------------------------------------
 def test_one_resolver_for_task_names():
-    from fp_adapter.rollout import resolve_task
+    from fp_adapter.evaluation.rollout import resolve_task
     from sims.tasks import TASK_ALIASES, resolve_task_name
 
     assert resolve_task_name("flip") == "push-and-flip" == resolve_task_name("push-and-flip")

@@ -18,7 +18,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fp_adapter import planning, spatial
+from fp_adapter import spatial
+from fp_adapter.runtime import planning
 
 ROOT = Path(__file__).resolve().parents[1]
 CKPT = ROOT / "plugins" / "checkpoints" / "local_force_push-and-flip"
@@ -180,7 +181,7 @@ def _patched(monkeypatch) -> int:
 def worker():
     """The issue's reference trial (push-and-flip, vision-global + the shipped local force
     policy, injected latencies, seed 20000) through the evaluation worker, cut to 0.6 s."""
-    from fp_adapter.evaluation import EvalSpec, _Worker
+    from fp_adapter.evaluation.eval_runs import EvalSpec, _Worker
 
     spec = EvalSpec(task="push-and-flip", policy="vision-global", method="force-policy",
                     local=str(CKPT), trials=1, seed=20000, latency_s=0.1, local_latency_s=0.005,

@@ -19,14 +19,15 @@ import numpy as np
 import pytest
 import torch
 
-from fp_adapter import action_chunk, planning, scheduler, spatial
-from fp_adapter.hybrid_controller import (
+from fp_adapter import spatial
+from fp_adapter.runtime import action_chunk, planning, scheduler
+from fp_adapter.runtime.hybrid_controller import (
     CommandRejected,
     HybridForcePositionController,
     MotionForceCommand,
     _vec,
 )
-from fp_adapter.robot_model import RobotModel
+from fp_adapter.runtime.robot_model import RobotModel
 from sims.scenes import make_backend
 
 
@@ -326,8 +327,8 @@ def test_ft_noise_is_bitwise_the_array_version():
 
 
 def test_local_policy_phi_terms_give_the_same_outputs():
-    from fp_adapter.local_inference import fold_batchnorm
-    from fp_adapter.local_policy import LocalPolicyConfig, LocalPolicyNet
+    from fp_adapter.learning.local_inference import fold_batchnorm
+    from fp_adapter.learning.local_network import LocalPolicyConfig, LocalPolicyNet
 
     torch.manual_seed(0)
     cfg = LocalPolicyConfig(image_size=32, history=8, horizon=4)
@@ -354,7 +355,7 @@ def test_local_policy_phi_terms_give_the_same_outputs():
 # -- end to end -----------------------------------------------------------------------------------
 def _readable(monkeypatch) -> None:
     """Swap this round's fast paths for the readable versions in every loaded module."""
-    from fp_adapter.scheduler import Scheduler
+    from fp_adapter.runtime.scheduler import Scheduler
     from sims.base import Backend
 
     refs = {
@@ -398,7 +399,7 @@ def test_seeded_trial_trace_is_bitwise_the_readable_paths_trace(monkeypatch):
     paths and once with the readable ones."""
     from pathlib import Path
 
-    from fp_adapter.evaluation import EvalSpec, _Worker
+    from fp_adapter.evaluation.eval_runs import EvalSpec, _Worker
 
     ckpt = Path(__file__).resolve().parents[1] / "plugins" / "checkpoints" / \
         "local_force_push-and-flip"

@@ -11,10 +11,9 @@ import numpy as np
 import pytest
 
 from fp_adapter.cli import main
-from fp_adapter.demonstrations import EpisodeWriter, episode_filename, list_episodes
-from fp_adapter.hybrid_controller import MotionForceCommand
-from fp_adapter.local_checkpoint import rehash_checkpoint
-from fp_adapter.vision_policy import (
+from fp_adapter.data.demonstrations import EpisodeWriter, episode_filename, list_episodes
+from fp_adapter.learning.local_checkpoint import rehash_checkpoint
+from fp_adapter.learning.vision_policy import (
     CheckpointError,
     TrainSettings,
     VisionGlobalPolicy,
@@ -22,6 +21,7 @@ from fp_adapter.vision_policy import (
     load_checkpoint,
     train_vision_policy,
 )
+from fp_adapter.runtime.hybrid_controller import MotionForceCommand
 
 ROOT = Path(__file__).resolve().parents[1]
 SIZE = 32
@@ -103,7 +103,7 @@ def test_two_cameras_get_one_tower_each_and_both_reach_the_output(tmp_path):
     net keeps the parameter names of the shipped checkpoints."""
     import torch
 
-    from fp_adapter.vision_policy import VisionMotorNet, VisionPolicyConfig, camera_names
+    from fp_adapter.learning.vision_policy import VisionMotorNet, VisionPolicyConfig, camera_names
 
     assert camera_names("global+wrist") == ("global", "wrist")
     for bad in ("", "global+", "wrist+wrist"):
@@ -136,7 +136,7 @@ def test_two_cameras_get_one_tower_each_and_both_reach_the_output(tmp_path):
     assert not np.allclose(a["phi"], b["phi"])
     with pytest.raises(ValueError, match="no 'wrist' image"):
         pol({"t": 0.0, "tcp_pose": tcp, "images": {"global": {"rgb": g}}})
-    from fp_adapter.force_global_policy import demo_observations
+    from fp_adapter.learning.force_global_policy import demo_observations
 
     obs = demo_observations(list_episodes(d)[:1], "global+wrist", every=10)
     assert [o["t"] for o in obs] == pytest.approx([0.0, 10 / 15, 20 / 15, 30 / 15])

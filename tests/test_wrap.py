@@ -14,9 +14,9 @@ from pathlib import Path
 import pybullet as pb
 import pytest
 
-from fp_adapter import plugin_manager as pmod
 from fp_adapter.cli import main
-from fp_adapter.results import json_keys
+from fp_adapter.evaluation.results import json_keys
+from fp_adapter.plugins import manager as pmod
 
 ROOT = Path(__file__).resolve().parents[1]
 BAD = ROOT / "tests" / "bad_plugins"

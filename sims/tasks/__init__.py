@@ -1,7 +1,8 @@
 """The paper's tasks, runnable on every backend (``TASKS`` maps names to classes).
 
 Task names: every entry point (``collect``, ``make_task``, ``wrap``/``eval`` through
-:func:`fp_adapter.rollout.resolve_task`) turns the name it is given into the canonical one with
+:func:`fp_adapter.evaluation.rollout.resolve_task`) turns the name it is given into the canonical one
+with
 :func:`resolve_task_name`, so an alias (``flip``) works everywhere or nowhere.
 """
 

@@ -13,8 +13,8 @@ parameter the variant leaves alone, and records the name as ``params["variant"]`
 
 Controller limits (:attr:`Task.contact_limits`, a :class:`ContactLimits`): the Cartesian
 impedance, the max contact wrench and the force-axis speed cap the task's contact phase needs. The
-deployment (``fp_adapter.rollout``) commands them instead of one global default and records them
-in its result; each task's docstring on the attribute says where its values come from.
+deployment (``fp_adapter.evaluation.rollout``) commands them instead of one global default and records
+them in its result; each task's docstring on the attribute says where its values come from.
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from fp_adapter.contact_limits import ContactLimits
+from fp_adapter.runtime.contact_limits import ContactLimits
 from sims.base import Backend
 from sims.robot import ToolSpec
 

@@ -1,6 +1,6 @@
 """Malformed plug-in: the hook implementation takes an argument the spec does not have."""
 
-from fp_adapter.hookspecs import hookimpl
+from fp_adapter.plugins.hookspecs import hookimpl
 
 
 @hookimpl

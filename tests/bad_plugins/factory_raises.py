@@ -1,6 +1,6 @@
 """Malformed plug-in: the factory raises (a missing checkpoint)."""
 
-from fp_adapter.hookspecs import hookimpl
+from fp_adapter.plugins.hookspecs import hookimpl
 
 
 def _load(ctx):

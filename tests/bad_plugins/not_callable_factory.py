@@ -1,6 +1,6 @@
 """Malformed plug-in: registers something that is not a factory."""
 
-from fp_adapter.hookspecs import hookimpl
+from fp_adapter.plugins.hookspecs import hookimpl
 
 
 @hookimpl

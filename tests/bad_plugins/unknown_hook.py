@@ -1,6 +1,6 @@
 """Malformed plug-in: a hook name with a typo."""
 
-from fp_adapter.hookspecs import hookimpl
+from fp_adapter.plugins.hookspecs import hookimpl
 
 
 @hookimpl
