@@ -45,7 +45,7 @@ COMPONENTS: dict[str, list[tuple[str, str]]] = {
     "command": [("fp_adapter/runtime/hybrid_controller.py", "__post_init__"),
                 ("fp_adapter/runtime/hybrid_controller.py", "with_motion")],
     "scheduler": [("fp_adapter/runtime/scheduler.py", "tick"),
-                  ("fp_adapter/runtime/scheduler.py", "poll")],
+                  ("fp_adapter/runtime/runners.py", "poll")],
     "planner": [("fp_adapter/runtime/planning.py", "step"),
                 ("fp_adapter/runtime/planning.py", "set_targets"),
                 ("fp_adapter/runtime/planning.py", "project")],

@@ -29,7 +29,7 @@ from fp_adapter.plugins.global_policy import (
 from fp_adapter.plugins.hookspecs import hookimpl
 from fp_adapter.plugins.manager import PluginError
 from fp_adapter.runtime.action_chunk import ActionChunk, ChunkError
-from fp_adapter.runtime.scheduler import Observation
+from fp_adapter.runtime.policies import Observation
 
 POSE = np.array([0.5, 0.0, 0.2, 0.0, 1.0, 0.0, 0.0])  # tool pointing down
 

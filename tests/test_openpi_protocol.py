@@ -88,7 +88,7 @@ def test_served_policy_answers_our_client_with_a_normalised_chunk(server):
 
 
 def test_ws_adapter_is_a_global_policy_with_the_servers_attributes(server):
-    from fp_adapter.runtime.scheduler import Observation
+    from fp_adapter.runtime.policies import Observation
 
     ad = OpenPIClientAdapter(server.uri)
     assert ad.cameras == ("global",) and ad.image_size == 64 and ad.action_dt == 0.1

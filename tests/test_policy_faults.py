@@ -29,8 +29,10 @@ from fp_adapter.learning.local_network import LocalPolicyConfig, LocalPolicyNet
 from fp_adapter.plugins.global_policy import adapt, validate_policy
 from fp_adapter.plugins.manager import PluginError
 from fp_adapter.runtime.action_chunk import ActionChunk
+from fp_adapter.runtime.policies import Observation
 from fp_adapter.runtime.robot_interface import SimRobot
-from fp_adapter.runtime.scheduler import Observation, Scheduler, SchedulerConfig, SimulatedRunner
+from fp_adapter.runtime.runners import SimulatedRunner
+from fp_adapter.runtime.scheduler import Scheduler, SchedulerConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 HOLD = ROOT / "tests" / "plugin_examples" / "hold.py"

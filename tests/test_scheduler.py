@@ -13,14 +13,10 @@ from fp_adapter.evaluation.scheduler_replay import InconsistentChunkPolicy, Refe
 from fp_adapter.runtime.action_chunk import ActionChunk
 from fp_adapter.runtime.chunk_merging import MERGERS
 from fp_adapter.runtime.hybrid_controller import MotionForceCommand
+from fp_adapter.runtime.policies import LocalAction
 from fp_adapter.runtime.router import RouterConfig
-from fp_adapter.runtime.scheduler import (
-    LocalAction,
-    Scheduler,
-    SchedulerConfig,
-    SimulatedRunner,
-    ThreadedRunner,
-)
+from fp_adapter.runtime.runners import SimulatedRunner, ThreadedRunner
+from fp_adapter.runtime.scheduler import Scheduler, SchedulerConfig
 from fp_adapter.spatial import matrix_to_quat
 
 DOWN_Q = matrix_to_quat(np.diag([1.0, -1.0, -1.0]))

@@ -20,7 +20,7 @@ import pytest
 import torch
 
 from fp_adapter import spatial
-from fp_adapter.runtime import action_chunk, planning, scheduler
+from fp_adapter.runtime import action_chunk, planning, policies
 from fp_adapter.runtime.hybrid_controller import (
     CommandRejected,
     HybridForcePositionController,
@@ -204,7 +204,7 @@ def test_local_action_from_deltas_is_the_per_row_product():
     rng = np.random.default_rng(17)
     pose = np.r_[0.5, 0.0, 0.2, spatial.quat_normalize(rng.normal(size=4))]
     deltas = np.concatenate([rng.normal(size=(16, 3)) * 1e-3, rng.normal(size=(16, 4))], axis=1)
-    act = scheduler.LocalAction.from_deltas(1.0, pose, 1.0 + 0.02 * np.arange(1, 17), deltas,
+    act = policies.LocalAction.from_deltas(1.0, pose, 1.0 + 0.02 * np.arange(1, 17), deltas,
                                             np.array([1.0, 0, 0, 0]), np.zeros(6), np.zeros(6))
     ref = np.array([spatial.quat_multiply(pose[3:], d) for d in deltas[:, 3:]])
     assert _same(act.motion.poses[:, 3:], ref)

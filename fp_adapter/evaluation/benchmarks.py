@@ -244,7 +244,7 @@ def _bench_observations(steps: int, phi_dim: int, seed: int, image_size: int,
     """``steps`` 50 Hz observations of a slow TCP motion pressing ~10 N, wrist frames at 15 Hz
     (random images, a new one whenever ``floor(15 t)`` changes) and a new phi every
     ``phi_every_s`` (the scheduler's global launch interval)."""
-    from fp_adapter.runtime.scheduler import Observation
+    from fp_adapter.runtime.policies import Observation
     from fp_adapter.spatial import axis_angle_to_matrix, matrix_to_quat
 
     rng = np.random.default_rng(seed)

@@ -5,10 +5,10 @@ Per 1 kHz tick (:func:`run_trial`), through the
 :class:`~fp_adapter.runtime.robot_interface.RobotInterface` only: read the robot, ``Scheduler.tick`` ->
 one atomic ``MotionForceCommand``, deliver/launch inference, send the command, ``wait()`` for the
 next control period. Inference runs on one of two runners (``RolloutConfig.runner``):
-``"simulated"`` (:class:`~fp_adapter.runtime.scheduler.SimulatedRunner`: a launched inference runs
+``"simulated"`` (:class:`~fp_adapter.runtime.runners.SimulatedRunner`: a launched inference runs
 synchronously and its chunk is released ``latency`` s of robot time later; the latency is the
 measured wall time of the call, or injected with ``RolloutConfig.latency_s``) or ``"threaded"``
-(:class:`~fp_adapter.runtime.scheduler.ThreadedRunner`: inference threads on the wall clock, for a robot
+(:class:`~fp_adapter.runtime.runners.ThreadedRunner`: inference threads on the wall clock, for a robot
 that ticks in real time, such as the ``socket`` robot of :mod:`fp_adapter.runtime.socket_robot`; the
 result then has ``control_loop``, the loop's tick periods, :func:`loop_timing`). A simulator
 offers an evaluator side channel (``robot.evaluator``,
@@ -77,6 +77,7 @@ from fp_adapter.methods import RUN_METHODS
 from fp_adapter.runtime.contact_limits import ContactLimits
 from fp_adapter.runtime.free_space import engaged_without_contact_s, free_space_engagements
 from fp_adapter.runtime.hybrid_controller import CommandRejected, ControllerFault
+from fp_adapter.runtime.policies import Observation
 from fp_adapter.runtime.robot_interface import (
     RobotInterface,
     SimRobot,
@@ -85,13 +86,8 @@ from fp_adapter.runtime.robot_interface import (
     latched_fault,
 )
 from fp_adapter.runtime.router import DEFAULT_ROUTER, router_config
-from fp_adapter.runtime.scheduler import (
-    Observation,
-    Scheduler,
-    SchedulerConfig,
-    SimulatedRunner,
-    ThreadedRunner,
-)
+from fp_adapter.runtime.runners import SimulatedRunner, ThreadedRunner
+from fp_adapter.runtime.scheduler import Scheduler, SchedulerConfig
 
 __all__ = [
     "METHOD",
@@ -138,9 +134,9 @@ class RolloutConfig:
     replaced by the task's limits in each trial). ``controller_limits``: explicit overrides of the
     task's limits, a dict of
     :class:`~fp_adapter.runtime.contact_limits.ContactLimits` fields (None: the task's own).
-    ``runner``: ``"simulated"`` (:class:`~fp_adapter.runtime.scheduler.SimulatedRunner`: inference runs
+    ``runner``: ``"simulated"`` (:class:`~fp_adapter.runtime.runners.SimulatedRunner`: inference runs
     synchronously and its result is released on the robot's clock, reproducible) or
-    ``"threaded"`` (:class:`~fp_adapter.runtime.scheduler.ThreadedRunner`: inference in threads on the
+    ``"threaded"`` (:class:`~fp_adapter.runtime.runners.ThreadedRunner`: inference in threads on the
     wall clock, for a robot whose ``wait()`` paces the loop in real time).
     """
 

@@ -334,7 +334,7 @@ def validate_local(local: Any, adapter: Any, obs: Any, path: str | None, local_c
                    config: Any, policy: str) -> dict:
     """Run the local policy once on the validation observation ``obs`` with the phi the global
     policy gave in its first chunk (``adapter.first_chunk``, after :func:`pair_phi`), and check
-    its output as the scheduler will (:func:`fp_adapter.runtime.scheduler.validate_local_action`, its
+    its output as the scheduler will (:func:`fp_adapter.runtime.policies.validate_local_action`, its
     motion chunk inside the workspace of the scheduler ``config``). Raises
     :class:`LocalPolicyMismatch` (one line: what the checkpoint needs, what the policy gave, what
     to do); returns ``{"phi_dim", "inference_s"}``. The local policy is reset afterwards."""
@@ -344,7 +344,7 @@ def validate_local(local: Any, adapter: Any, obs: Any, path: str | None, local_c
     import numpy as np
 
     from fp_adapter.runtime.action_chunk import ChunkError, validate_chunk
-    from fp_adapter.runtime.scheduler import validate_local_action
+    from fp_adapter.runtime.policies import validate_local_action
 
     chunk = adapter.first_chunk
     phi = None if chunk is None or chunk.phi is None else np.asarray(chunk.phi).reshape(-1)

@@ -33,7 +33,9 @@ import numpy as np
 
 from fp_adapter.evaluation.metrics import block_average, force_jerk, motion_jerk, rms, sparc
 from fp_adapter.runtime.action_chunk import ActionChunk
-from fp_adapter.runtime.scheduler import Observation, Scheduler, SchedulerConfig, SimulatedRunner
+from fp_adapter.runtime.policies import Observation
+from fp_adapter.runtime.runners import SimulatedRunner
+from fp_adapter.runtime.scheduler import Scheduler, SchedulerConfig
 from fp_adapter.spatial import axis_angle_to_matrix, matrix_to_quat
 
 __all__ = ["ReferencePath", "InconsistentChunkPolicy", "run_replay", "REPLAY_MODES",

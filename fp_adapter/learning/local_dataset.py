@@ -310,7 +310,7 @@ class PolicyPhi:
         return {"source": self.name, "dim": self.dim, "camera": self.camera, "policy": self.label}
 
     def episode_phi(self, ep: Episode, frames: CameraFrames) -> tuple[np.ndarray, np.ndarray]:
-        from fp_adapter.runtime.scheduler import Observation
+        from fp_adapter.runtime.policies import Observation
 
         tj = _observe_times(ep, self.camera)
         self.policy.reset()

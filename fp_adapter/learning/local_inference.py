@@ -1,8 +1,8 @@
 """Real-time local force policy: the scheduler's ``LocalPolicy`` over a trained checkpoint.
 
 :class:`LocalForcePolicy` is called by the scheduler's local worker at 50 Hz with an
-:class:`~fp_adapter.runtime.scheduler.Observation` and returns a
-:class:`~fp_adapter.runtime.scheduler.LocalAction`. Per call it
+:class:`~fp_adapter.runtime.policies.Observation` and returns a
+:class:`~fp_adapter.runtime.policies.LocalAction`. Per call it
 
 1. appends the measured TCP pose and wrench to its own history (the scheduler passes only the
    current state) and builds the T_o-step proprioception with the training code's
@@ -50,7 +50,7 @@ from fp_adapter.learning.local_dataset import (
 from fp_adapter.learning.local_network import LocalPolicyNet, PhiConditioning, WristEncoder
 from fp_adapter.runtime.action_chunk import matrices_to_quats
 from fp_adapter.runtime.hybrid_controller import DEFAULT_MAX_CONTACT_WRENCH
-from fp_adapter.runtime.scheduler import LocalAction, Observation
+from fp_adapter.runtime.policies import LocalAction, Observation
 from fp_adapter.spatial import matrix_to_quat, rot6d_to_matrices
 
 __all__ = ["LocalForcePolicy", "fold_batchnorm", "wrist_frame"]

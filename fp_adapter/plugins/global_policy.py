@@ -49,7 +49,7 @@ import numpy as np
 
 from fp_adapter.plugins.manager import PluginError, plugin_source, registrations
 from fp_adapter.runtime.action_chunk import ActionChunk, ChunkError, resample_to_grid, validate_chunk
-from fp_adapter.runtime.scheduler import Observation
+from fp_adapter.runtime.policies import Observation
 from fp_adapter.spatial import quat_to_matrix
 
 __all__ = [

@@ -1,6 +1,6 @@
 """A policy in its own process, so that its inference does not share the control loop's GIL.
 
-With :class:`~fp_adapter.runtime.scheduler.ThreadedRunner`, inference runs in threads of the control
+With :class:`~fp_adapter.runtime.runners.ThreadedRunner`, inference runs in threads of the control
 loop's process: a policy that computes in Python (pre-processing, a Python-heavy model) holds
 the GIL and the 1 kHz loop waits for it, up to the interpreter's switch interval (5 ms) at a
 time. :class:`ProcessPolicy` runs the policy in a child process instead; the inference thread

@@ -20,8 +20,9 @@ is never shared between threads; the DTW alignment therefore also runs there, ~2
 ``ceil(t_DTW / dt)`` term is the one-step look-ahead of a target due at the end of the step.
 
 Inference never blocks execution: workers only swap results into slots under a lock held for
-microseconds. The same logic runs under two drivers: :class:`ThreadedRunner` (real threads, wall
-clock; deployment) and :class:`SimulatedRunner` (a simulated clock: each call runs synchronously at
+microseconds. The same logic runs under two drivers (:mod:`fp_adapter.runtime.runners`):
+:class:`~fp_adapter.runtime.runners.ThreadedRunner` (real threads, wall clock; deployment) and
+:class:`~fp_adapter.runtime.runners.SimulatedRunner` (a simulated clock: each call runs synchronously at
 its launch time and its result is released ``latency`` seconds later; replays, benchmarks, tests).
 
 **Faults.** An inference exception, a malformed or non-finite output, a chunk outside the
@@ -49,10 +50,9 @@ import collections
 import logging
 import math
 import threading
-import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 
@@ -80,12 +80,17 @@ from fp_adapter.runtime.hybrid_controller import (
     MotionForceCommand,
 )
 from fp_adapter.runtime.planning import PlannerLimits, make_planner, retime_path
+from fp_adapter.runtime.policies import (
+    GlobalPolicy,
+    LocalPolicy,
+    Observation,
+    validate_local_action,
+)
 from fp_adapter.runtime.router import LOCAL, Router, RouterConfig
 from fp_adapter.spatial import (
     continuous_signs,
     matrix_to_quat,
     quat_multiply,
-    quat_multiply_rows,
     quat_normalize,
     quat_to_matrix,
     quat_to_matrix_rows,
@@ -93,89 +98,13 @@ from fp_adapter.spatial import (
 )
 
 __all__ = [
-    "Observation",
-    "GlobalPolicy",
-    "LocalPolicy",
-    "LocalAction",
     "SchedulerConfig",
     "ScheduledCommand",
     "Scheduler",
     "Request",
-    "SimulatedRunner",
-    "ThreadedRunner",
-    "validate_local_action",
 ]
 
 log = logging.getLogger("fp_adapter.scheduler")
-
-
-# -- what policies see and return ---------------------------------------------------------------
-@dataclass(frozen=True)
-class Observation:
-    """What the scheduler hands a policy: ``t`` (s) when the state was measured, the measured TCP
-    ``tcp_pose`` (7,), ``tcp_twist`` (6,) and ``wrench`` (6,), the latest global feature ``phi``
-    (or None), and ``extra``: whatever the user's ``obs_fn(t)`` returns (images, ...)."""
-
-    t: float
-    tcp_pose: np.ndarray
-    tcp_twist: np.ndarray
-    wrench: np.ndarray
-    phi: np.ndarray | None = None
-    extra: Any = None
-
-
-class GlobalPolicy(Protocol):
-    """The user's visuomotor policy: ``reset()``, and a call returning an
-    :class:`~fp_adapter.runtime.action_chunk.ActionChunk` whose ``t_obs`` is ``obs.t``."""
-
-    def reset(self) -> None: ...
-
-    def __call__(self, obs: Observation) -> ActionChunk: ...
-
-
-@dataclass(frozen=True)
-class LocalAction:
-    """Output of the local force policy, computed from the observation at ``t_obs`` (s).
-
-    * ``frame``: interaction frame orientation relative to the TCP at ``t_obs`` (quaternion
-      ``[w, x, y, z]``, TCP axes); its origin is the TCP.
-    * ``mask_prob``: (6,) probability that each frame axis ``[x, y, z, rx, ry, rz]`` is
-      force-controlled (the selection mask before thresholding; the router's signal).
-    * ``wrench``: (6,) reference wrench in frame axes (N, N*m), robot on environment.
-    * ``motion``: the motion chunk as absolute TCP poses (:meth:`from_deltas` builds one from the
-      relative motions ``Delta s`` a local policy predicts).
-    """
-
-    t_obs: float
-    frame: np.ndarray
-    mask_prob: np.ndarray
-    wrench: np.ndarray
-    motion: ActionChunk
-
-    @staticmethod
-    def from_deltas(t_obs: float, tcp_pose: np.ndarray, t: np.ndarray, deltas: np.ndarray,
-                    frame: np.ndarray, mask_prob: np.ndarray, wrench: np.ndarray) -> LocalAction:
-        """Compose relative motions with the TCP pose at the observation: ``deltas`` (N, 7) are
-        ``[dp, dq]`` in TCP axes, ``p = p0 + R0 dp``, ``q = q0 * dq``; ``t`` (N,) their due times."""
-        p0 = np.asarray(tcp_pose[:3], float)
-        q0 = np.asarray(tcp_pose[3:], float)
-        R0 = quat_to_matrix(q0)
-        d = np.asarray(deltas, float)
-        poses = np.empty((d.shape[0], 7))
-        poses[:, :3] = p0 + d[:, :3] @ R0.T
-        poses[:, 3:] = quat_multiply_rows(q0, d[:, 3:])
-        return LocalAction(t_obs, np.asarray(frame, float), np.asarray(mask_prob, float),
-                           np.asarray(wrench, float),
-                           ActionChunk(t=np.asarray(t, float), poses=poses, t_obs=t_obs,
-                                       source="local"))
-
-
-class LocalPolicy(Protocol):
-    """The local force policy: ``reset()`` and a call returning a :class:`LocalAction`."""
-
-    def reset(self) -> None: ...
-
-    def __call__(self, obs: Observation) -> LocalAction: ...
 
 
 # -- configuration and outputs ------------------------------------------------------------------
@@ -283,36 +212,6 @@ _STAT_KEYS = (
     "retimed", "infeasible", "superseded", "hold_steps", "command_errors", "planner_failures",
     "router_switches", "global_valid", "local_valid", "global_failed", "local_failed",
     "global_late", "local_late")
-
-
-def validate_local_action(act: Any, max_wrench: np.ndarray) -> dict[str, np.ndarray]:
-    """Check a local policy's output: a :class:`LocalAction` with a (4,) unit quaternion
-    ``frame``, (6,) ``mask_prob`` in [0, 1] and a (6,) ``wrench`` within ``+-max_wrench`` (N,
-    N*m), all finite. Returns those three as float arrays (the frame normalised); raises
-    :class:`ChunkError` naming the field. The motion chunk is checked by the caller."""
-    if not isinstance(act, LocalAction):
-        raise ChunkError("malformed", f"expected a LocalAction, got {type(act).__name__}")
-    vals = {}
-    for name, n in (("frame", 4), ("mask_prob", 6), ("wrench", 6)):
-        try:
-            a = np.array(getattr(act, name), dtype=float).reshape(-1)
-        except (TypeError, ValueError) as exc:
-            raise ChunkError("malformed", f"{name} is not numeric") from exc
-        if a.shape != (n,):
-            raise ChunkError("malformed", f"{name} has {a.size} values, expected {n}")
-        if not np.all(np.isfinite(a)):
-            raise ChunkError("nonfinite", f"{name} contains NaN or inf")
-        vals[name] = a
-    if np.any(vals["mask_prob"] < 0) or np.any(vals["mask_prob"] > 1):
-        raise ChunkError("malformed", "mask probabilities outside [0, 1]")
-    if np.any(np.abs(vals["wrench"]) > max_wrench):
-        raise ChunkError("malformed", f"reference wrench {vals['wrench'].round(2).tolist()} "
-                                      f"beyond the max contact wrench")
-    if abs(np.linalg.norm(vals["frame"]) - 1.0) > 0.1:
-        raise ChunkError("malformed", f"frame quaternion norm "
-                                      f"{np.linalg.norm(vals['frame']):.3f} is not 1")
-    vals["frame"] = quat_normalize(vals["frame"])
-    return vals
 
 
 class Scheduler:
@@ -766,117 +665,3 @@ class Scheduler:
         self._pops.append(g)
         with self._lock:
             self.stats["planner_failures"] = self.planner.failures
-
-
-# -- drivers ------------------------------------------------------------------------------------
-@dataclass
-class _Job:
-    req: Request
-    result: Any
-    error: BaseException | None
-    t_done: float
-
-
-class SimulatedRunner:
-    """Inference on a simulated clock: call :meth:`poll` once per control tick, after
-    :meth:`Scheduler.tick`. A launched policy runs synchronously; its result is handed in
-    ``latency`` seconds of simulated time later: ``global_latency(i)`` / ``local_latency(i)`` for
-    the i-th call (s), or the measured wall time of the call when None."""
-
-    def __init__(self, scheduler: Scheduler,
-                 global_latency: Callable[[int], float] | None = None,
-                 local_latency: Callable[[int], float] | None = None) -> None:
-        self.s = scheduler
-        self.latency = {"global": global_latency, "local": local_latency}
-        self._jobs: dict[str, _Job | None] = {"global": None, "local": None}
-        self._calls = {"global": 0, "local": 0}
-
-    def reset(self) -> None:
-        """Reset the policies and forget jobs in flight."""
-        for pol in (self.s.global_policy, self.s.local_policy):
-            if pol is not None and hasattr(pol, "reset"):
-                pol.reset()
-        self._jobs = {"global": None, "local": None}
-        self._calls = {"global": 0, "local": 0}
-
-    def poll(self, t: float) -> None:
-        """Deliver results due by ``t`` (s) and launch what the scheduler asks for."""
-        s = self.s
-        for kind, policy in (("global", s.global_policy), ("local", s.local_policy)):
-            if policy is None:
-                continue
-            job = self._jobs[kind]
-            if job is not None and t >= job.t_done - 1e-9:
-                s.finish(job.req, job.result, t, job.error)
-                self._jobs[kind] = job = None
-            if job is None and s.launch_due(kind, t):
-                req = s.begin(kind, t)
-                t0 = time.perf_counter()
-                result, err = None, None
-                try:
-                    result = policy(req.obs)
-                except Exception as exc:  # noqa: BLE001 - any policy failure is a counted fault
-                    err = exc
-                fn = self.latency[kind]
-                lat = (time.perf_counter() - t0) if fn is None else float(fn(self._calls[kind]))
-                self._calls[kind] += 1
-                self._jobs[kind] = _Job(req, result, err, t + max(lat, 0.0))
-
-
-class ThreadedRunner:
-    """Inference in real threads (deployment): one worker per policy. ``clock()`` must return the
-    scheduler's time base (s); the default is the time of the latest tick. The control loop keeps
-    calling :meth:`Scheduler.tick` at its own rate; nothing here ever waits on it."""
-
-    def __init__(self, scheduler: Scheduler, clock: Callable[[], float] | None = None,
-                 poll_s: float = 0.002) -> None:
-        self.s = scheduler
-        self.clock = clock or scheduler.now
-        self.poll_s = poll_s
-        self._stop = threading.Event()
-        self._threads: list[threading.Thread] = []
-
-    def start(self) -> None:
-        """Reset the policies and start the workers."""
-        self._stop.clear()
-        for kind, policy in (("global", self.s.global_policy), ("local", self.s.local_policy)):
-            if policy is None:
-                continue
-            if hasattr(policy, "reset"):
-                policy.reset()
-            th = threading.Thread(target=self._worker, args=(kind, policy),
-                                  name=f"fp-{kind}-inference", daemon=True)
-            th.start()
-            self._threads.append(th)
-
-    def stop(self, timeout: float = 2.0) -> None:
-        """Ask the workers to stop and wait up to ``timeout`` s for each."""
-        self._stop.set()
-        for th in self._threads:
-            th.join(timeout)
-        self._threads = []
-
-    def __enter__(self) -> ThreadedRunner:
-        self.start()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.stop()
-
-    def _worker(self, kind: str, policy) -> None:
-        s = self.s
-        period = s.config.dt_exec
-        while not self._stop.is_set():
-            t = self.clock()
-            if not s.launch_due(kind, t):
-                self._stop.wait(self.poll_s)
-                continue
-            req = s.begin(kind, t)
-            result, err = None, None
-            try:
-                result = policy(req.obs)
-            except Exception as exc:  # noqa: BLE001 - any policy failure is a counted fault
-                err = exc
-            s.finish(req, result, self.clock(), err)
-            if kind == "local":  # 50 Hz: wait for the next period
-                self._stop.wait(max(period - (self.clock() - t), 0.0))
