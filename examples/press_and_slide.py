@@ -28,7 +28,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without install
 
-from fp_adapter.runtime.hybrid_controller import HybridForcePositionController, MotionForceCommand  # noqa: E402
+from fp_adapter.runtime.controller_types import MotionForceCommand
+from fp_adapter.runtime.hybrid_controller import HybridForcePositionController  # noqa: E402
 from fp_adapter.runtime.robot_model import RobotModel  # noqa: E402
 from fp_adapter.spatial import frame_with_z, matrix_to_quat  # noqa: E402
 from sims.scenes import make_backend, press_surface  # noqa: E402

@@ -33,10 +33,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without install
 
-from fp_adapter.runtime.hybrid_controller import (  # noqa: E402
-    HybridForcePositionController,
-    MotionForceCommand,
-)
+from fp_adapter.runtime.controller_types import MotionForceCommand
+from fp_adapter.runtime.hybrid_controller import HybridForcePositionController
 from fp_adapter.runtime.robot_model import RobotModel  # noqa: E402
 from fp_adapter.spatial import matrix_to_quat  # noqa: E402
 from sims.robot import HOME_Q  # noqa: E402

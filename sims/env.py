@@ -2,7 +2,7 @@
 
 ``env.reset(seed=...)`` builds a new randomised layout and returns ``(obs, info)``;
 ``env.step(cmd)`` executes one control period (``1 / control_hz`` s, 20 ms by default) of the
-atomic :class:`~fp_adapter.runtime.hybrid_controller.MotionForceCommand` ``cmd`` and returns
+atomic :class:`~fp_adapter.runtime.controller_types.MotionForceCommand` ``cmd`` and returns
 ``(obs, reward, terminated, truncated, info)``. Between two 50 Hz commands the pose target advances
 with the command's feed-forward twist (a first-order hold), as a motion-force controller
 interpolates its streamed targets.
@@ -49,12 +49,8 @@ from typing import Protocol
 
 import numpy as np
 
-from fp_adapter.runtime.hybrid_controller import (
-    CommandRejected,
-    ControllerFault,
-    HybridForcePositionController,
-    MotionForceCommand,
-)
+from fp_adapter.runtime.controller_types import CommandRejected, ControllerFault, MotionForceCommand
+from fp_adapter.runtime.hybrid_controller import HybridForcePositionController
 from fp_adapter.runtime.robot_model import RobotModel
 from fp_adapter.spatial import matrix_to_quat
 from sims.base import ROBOT_LINKS, Backend, CameraSpec

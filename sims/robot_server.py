@@ -26,7 +26,7 @@ import time
 
 import numpy as np
 
-from fp_adapter.runtime.hybrid_controller import CommandRejected, ControllerFault
+from fp_adapter.runtime.controller_types import CommandRejected, ControllerFault
 from fp_adapter.runtime.robot_interface import SimRobot
 from fp_adapter.runtime.robot_wire import (
     Message,

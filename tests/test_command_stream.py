@@ -13,7 +13,7 @@ import pytest
 from fp_adapter.cli import main
 from fp_adapter.data import demonstrations as dm
 from fp_adapter.learning.local_dataset import PoseStream, action_targets, target_stream
-from fp_adapter.runtime.hybrid_controller import MotionForceCommand
+from fp_adapter.runtime.controller_types import MotionForceCommand
 from fp_adapter.spatial import axis_angle_to_matrix, frame_with_z, matrix_to_quat, quat_to_matrix
 
 META = {"task": "plug", "backend": "pybullet", "seed": 3, "parameters": {}}

@@ -11,12 +11,14 @@ import numpy as np
 import pytest
 
 from fp_adapter.runtime import hybrid_controller as hc
-from fp_adapter.runtime.hybrid_controller import (
+from fp_adapter.runtime.controller_types import (
+    DEFAULT_STIFFNESS,
     CommandRejected,
+    ControllerLimits,
     ControllerSettings,
-    HybridForcePositionController,
     MotionForceCommand,
 )
+from fp_adapter.runtime.hybrid_controller import HybridForcePositionController
 from fp_adapter.runtime.robot_model import RobotModel
 from fp_adapter.spatial import axis_angle_to_matrix, matrix_to_quat, matrix_to_rotvec
 from sims.robot import HOME_Q
@@ -26,7 +28,7 @@ ROOT = Path(__file__).resolve().parents[1]
 DOWN = np.diag([1.0, -1.0, -1.0])
 Q_DOWN = matrix_to_quat(DOWN)
 Z_AXIS = (False, False, True, False, False, False)
-LIMITS = hc.ControllerLimits()
+LIMITS = ControllerLimits()
 
 
 def load_example():
@@ -296,7 +298,7 @@ def test_non_finite_joint_state_faults_with_the_last_gravity_torque(arm):
     assert np.allclose(tau, h_good)
     tau = ctl.compute(st.t, st.q, st.dq, st.wrench)  # a good state again: the hold runs
     assert np.all(np.isfinite(tau)) and np.allclose(ctl.cmd.pose[:3], model.p)
-    assert ctl.cmd.stiffness[0] == pytest.approx(hc.DEFAULT_STIFFNESS[0] * 0.25)
+    assert ctl.cmd.stiffness[0] == pytest.approx(DEFAULT_STIFFNESS[0] * 0.25)
 
 
 def test_reference_restarts_from_the_measured_pose(arm):

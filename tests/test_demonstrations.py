@@ -18,7 +18,7 @@ import pytest
 
 from fp_adapter import atomic_io as aio
 from fp_adapter.data import demonstrations as dm
-from fp_adapter.runtime.hybrid_controller import MotionForceCommand
+from fp_adapter.runtime.controller_types import MotionForceCommand
 from fp_adapter.spatial import axis_angle_to_matrix, frame_with_z, matrix_to_quat
 
 REPO = Path(__file__).resolve().parents[1]
@@ -447,7 +447,7 @@ def test_hard_crash_mid_write_keeps_finished_episodes(episode, tmp_path):
         for k in range(100):
             w.add_state(k * 1e-3, [0, 0, 0, 1, 0, 0, 0], np.zeros(6), np.zeros(6),
                         np.zeros(7), np.zeros(7), 0.0)
-        from fp_adapter.runtime.hybrid_controller import MotionForceCommand
+        from fp_adapter.runtime.controller_types import MotionForceCommand
         w.add_command(0.0, MotionForceCommand(pose=[0, 0, 0, 1, 0, 0, 0]))
         w.finish(True, {{}})
     """)

@@ -18,7 +18,7 @@ from fp_adapter.evaluation.plots import (
     result_traces,
 )
 from fp_adapter.evaluation.report import ci95
-from fp_adapter.runtime.hybrid_controller import MotionForceCommand
+from fp_adapter.runtime.controller_types import MotionForceCommand
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 

@@ -46,7 +46,7 @@ def _force_demo(path: Path, seed: int, duration: float = 2.0) -> None:
     meta = {"task": "push-and-flip", "backend": "pybullet", "seed": seed, "parameters": {}}
     w = EpisodeWriter(path, meta)
     x0 = 0.5 + 0.02 * rng.standard_normal()
-    from fp_adapter.runtime.hybrid_controller import MotionForceCommand
+    from fp_adapter.runtime.controller_types import MotionForceCommand
 
     for i in range(int(duration * 1000) + 1):
         t = i / 1000.0

@@ -8,12 +8,8 @@ import numpy as np
 import pytest
 
 from fp_adapter.runtime import hybrid_controller as hc
-from fp_adapter.runtime.hybrid_controller import (
-    CommandRejected,
-    ControllerFault,
-    HybridForcePositionController,
-    MotionForceCommand,
-)
+from fp_adapter.runtime.controller_types import CommandRejected, ControllerFault, MotionForceCommand
+from fp_adapter.runtime.hybrid_controller import HybridForcePositionController
 from fp_adapter.runtime.robot_model import RobotModel
 from fp_adapter.spatial import (
     axis_angle_to_matrix,

@@ -22,7 +22,7 @@ from fp_adapter.data.lerobot_export import (
     hemisphere,
     image_key,
 )
-from fp_adapter.runtime.hybrid_controller import MotionForceCommand
+from fp_adapter.runtime.controller_types import MotionForceCommand
 from fp_adapter.spatial import axis_angle_to_matrix, matrix_to_quat
 
 DURATION = 1.6  # s

@@ -48,7 +48,7 @@ from fp_adapter.learning.local_network import (
 )
 from fp_adapter.learning.training import TrainConfig, evaluate, train
 from fp_adapter.plugins.global_policy import derive_phi
-from fp_adapter.runtime.hybrid_controller import MotionForceCommand
+from fp_adapter.runtime.controller_types import MotionForceCommand
 from fp_adapter.runtime.policies import LocalAction, Observation
 from fp_adapter.spatial import (
     axis_angle_to_matrix,

@@ -228,7 +228,7 @@ def test_hook_fp_register_tasks(installed, capsys):
 
 
 def test_hook_fp_register_robots(installed):
-    from fp_adapter.runtime.hybrid_controller import MotionForceCommand
+    from fp_adapter.runtime.controller_types import MotionForceCommand
     from fp_adapter.runtime.robot_interface import RobotInterface, SimRobot
 
     pm = make_plugin_manager()

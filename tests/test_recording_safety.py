@@ -24,7 +24,7 @@ from fp_adapter import atomic_io as aio
 from fp_adapter.cli import main as cli_main
 from fp_adapter.data import demonstrations as dm
 from fp_adapter.data import recording_safety as rs
-from fp_adapter.runtime.hybrid_controller import MotionForceCommand
+from fp_adapter.runtime.controller_types import MotionForceCommand
 
 REPO = Path(__file__).resolve().parents[1]
 K = np.array([[20.0, 0.0, 8.0], [0.0, 20.0, 8.0], [0.0, 0.0, 1.0]])

@@ -17,7 +17,7 @@ import pytest
 from fp_adapter.evaluation.rollout import RolloutConfig, make_robot, run_trial
 from fp_adapter.plugins.manager import make_from_registry
 from fp_adapter.runtime.action_chunk import ActionChunk
-from fp_adapter.runtime.hybrid_controller import CommandRejected, MotionForceCommand
+from fp_adapter.runtime.controller_types import CommandRejected, MotionForceCommand
 from fp_adapter.runtime.robot_interface import RobotInterface, evaluator_of
 from fp_adapter.runtime.robot_wire import (
     Message,

@@ -12,7 +12,7 @@ import pytest
 from fp_adapter.evaluation.scheduler_replay import InconsistentChunkPolicy, ReferencePath, run_replay
 from fp_adapter.runtime.action_chunk import ActionChunk
 from fp_adapter.runtime.chunk_merging import MERGERS
-from fp_adapter.runtime.hybrid_controller import MotionForceCommand
+from fp_adapter.runtime.controller_types import MotionForceCommand
 from fp_adapter.runtime.policies import LocalAction
 from fp_adapter.runtime.router import RouterConfig
 from fp_adapter.runtime.runners import SimulatedRunner, ThreadedRunner

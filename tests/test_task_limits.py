@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from fp_adapter.evaluation.rollout import RolloutConfig, resolve_contact_limits, run_trial
-from fp_adapter.runtime.hybrid_controller import (
+from fp_adapter.runtime.controller_types import (
     DEFAULT_MAX_CONTACT_WRENCH,
     DEFAULT_STIFFNESS,
     ControllerLimits,

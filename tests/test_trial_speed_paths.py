@@ -21,12 +21,8 @@ import torch
 
 from fp_adapter import spatial
 from fp_adapter.runtime import action_chunk, planning, policies
-from fp_adapter.runtime.hybrid_controller import (
-    CommandRejected,
-    HybridForcePositionController,
-    MotionForceCommand,
-    _vec,
-)
+from fp_adapter.runtime.controller_types import CommandRejected, MotionForceCommand, _vec
+from fp_adapter.runtime.hybrid_controller import HybridForcePositionController
 from fp_adapter.runtime.robot_model import RobotModel
 from sims.scenes import make_backend
 

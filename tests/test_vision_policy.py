@@ -21,7 +21,7 @@ from fp_adapter.learning.vision_policy import (
     load_checkpoint,
     train_vision_policy,
 )
-from fp_adapter.runtime.hybrid_controller import MotionForceCommand
+from fp_adapter.runtime.controller_types import MotionForceCommand
 
 ROOT = Path(__file__).resolve().parents[1]
 SIZE = 32

@@ -24,7 +24,8 @@ def bench_controller(backend: str = "pybullet", ticks: int = 3000, blocks: int =
     ``full_step_us`` the mean of all three, ``ratio = full / physics``; both come from the same
     ticks. The median over ``blocks`` blocks of ``ticks`` ticks is reported.
     """
-    from fp_adapter.runtime.hybrid_controller import HybridForcePositionController, MotionForceCommand
+    from fp_adapter.runtime.controller_types import MotionForceCommand
+    from fp_adapter.runtime.hybrid_controller import HybridForcePositionController
     from fp_adapter.runtime.robot_model import RobotModel
     from fp_adapter.spatial import frame_with_z, matrix_to_quat
     from sims.scenes import make_backend, press_surface

@@ -75,8 +75,8 @@ import numpy as np
 
 from fp_adapter.methods import RUN_METHODS
 from fp_adapter.runtime.contact_limits import ContactLimits
+from fp_adapter.runtime.controller_types import CommandRejected, ControllerFault
 from fp_adapter.runtime.free_space import engaged_without_contact_s, free_space_engagements
-from fp_adapter.runtime.hybrid_controller import CommandRejected, ControllerFault
 from fp_adapter.runtime.policies import Observation
 from fp_adapter.runtime.robot_interface import (
     RobotInterface,

@@ -49,7 +49,7 @@ from fp_adapter.learning.local_dataset import (
 )
 from fp_adapter.learning.local_network import LocalPolicyNet, PhiConditioning, WristEncoder
 from fp_adapter.runtime.action_chunk import matrices_to_quats
-from fp_adapter.runtime.hybrid_controller import DEFAULT_MAX_CONTACT_WRENCH
+from fp_adapter.runtime.controller_types import DEFAULT_MAX_CONTACT_WRENCH
 from fp_adapter.runtime.policies import LocalAction, Observation
 from fp_adapter.spatial import matrix_to_quat, rot6d_to_matrices
 

@@ -80,7 +80,7 @@ def fp_register_robots(register):
     description="")``.
 
     ``factory(**options)`` returns a :class:`fp_adapter.runtime.robot_interface.RobotInterface`, whose
-    ``send(cmd)`` takes one atomic :class:`fp_adapter.runtime.hybrid_controller.MotionForceCommand`
+    ``send(cmd)`` takes one atomic :class:`fp_adapter.runtime.controller_types.MotionForceCommand`
     (pose target m / quaternion, reference wrench N / N*m in the force frame, force frame, force
     axes, Cartesian impedance N/m and N*m/rad, max contact wrench, force-axis speed cap m/s and
     rad/s), mirroring the Flexiv RDK motion-force mode, and whose ``read()`` returns the TCP pose,

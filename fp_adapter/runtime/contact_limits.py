@@ -3,7 +3,7 @@
 A task (``sims.tasks``, or a plug-in's) names the Cartesian impedance, the max contact wrench and
 the force-axis speed cap its contact phase needs; the deployment (``fp_adapter.evaluation.rollout``)
 commands them and checks them against the robot's
-:class:`~fp_adapter.runtime.hybrid_controller.ControllerLimits`. The type lives here, beside the
+:class:`~fp_adapter.runtime.controller_types.ControllerLimits`. The type lives here, beside the
 controller, so that the control loop never imports a simulator to read a task's limits.
 """
 
@@ -14,7 +14,7 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from fp_adapter.runtime.hybrid_controller import (
+from fp_adapter.runtime.controller_types import (
     DEFAULT_MAX_CONTACT_WRENCH,
     DEFAULT_STIFFNESS,
     MotionForceCommand,
@@ -80,7 +80,7 @@ class ContactLimits:
 
     def check_within(self, limits, where: str) -> None:
         """Raise ``ValueError`` (naming ``where``, the field, its value and the bound) unless
-        every value is within ``limits`` (a ``fp_adapter.runtime.hybrid_controller.ControllerLimits``:
+        every value is within ``limits`` (a ``fp_adapter.runtime.controller_types.ControllerLimits``:
         ``max_stiffness``, ``max_wrench``, ``max_speed``)."""
         for name, value, bound in (("stiffness", self.stiffness, limits.max_stiffness),
                                    ("max_contact_wrench", self.max_contact_wrench,

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from fp_adapter.runtime.hybrid_controller import ControllerSettings
+from fp_adapter.runtime.controller_types import ControllerSettings
 
 __all__ = ["CONTACT_N", "WINDOW_S", "free_space_engagements", "engaged_without_contact_s"]
 

@@ -2,7 +2,7 @@
 
 A real arm is a plug-in (hook ``fp_register_robots``) implementing :class:`RobotInterface`: the
 loop reads the measured TCP state, sends one atomic
-:class:`~fp_adapter.runtime.hybrid_controller.MotionForceCommand` (the Flexiv RDK non-real-time
+:class:`~fp_adapter.runtime.controller_types.MotionForceCommand` (the Flexiv RDK non-real-time
 Cartesian motion-force mode: pose, reference wrench, force frame, force axes, impedance, max contact
 wrench, speed cap together), and waits for the next control period. :class:`SimRobot` implements it on a
 simulated task environment (``sims.env.TaskEnv``, duck-typed: this module never imports a
@@ -31,7 +31,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from fp_adapter.runtime.hybrid_controller import MotionForceCommand
+from fp_adapter.runtime.controller_types import MotionForceCommand
 from fp_adapter.spatial import matrix_to_quat
 
 __all__ = ["RobotReading", "RobotInterface", "TrialEvaluator", "SimRobot", "evaluator_of",
@@ -62,8 +62,8 @@ class RobotInterface(Protocol):
 
     def send(self, cmd: MotionForceCommand) -> None:
         """Execute ``cmd`` atomically from now on; raise
-        :class:`~fp_adapter.runtime.hybrid_controller.CommandRejected` (the previous command keeps
-        running) or :class:`~fp_adapter.runtime.hybrid_controller.ControllerFault` (latched)."""
+        :class:`~fp_adapter.runtime.controller_types.CommandRejected` (the previous command keeps
+        running) or :class:`~fp_adapter.runtime.controller_types.ControllerFault` (latched)."""
         ...
 
     def observation(self) -> dict:
@@ -88,7 +88,7 @@ class TrialEvaluator(Protocol):
     ``task_name``; ``stage_names`` (the task's stages in order); ``duration_s`` (s, the task's
     time limit); ``contact_limits`` (the task's
     :class:`~fp_adapter.runtime.contact_limits.ContactLimits`); ``controller_limits`` (the robot
-    controller's :class:`~fp_adapter.runtime.hybrid_controller.ControllerLimits`).
+    controller's :class:`~fp_adapter.runtime.controller_types.ControllerLimits`).
     """
 
     task_name: str

@@ -18,7 +18,7 @@ Messages (client -> server, then the server's reply):
 * ``hello`` -> ``hello`` (meta: ``dt`` s, ``mode`` ``"stepped"`` or ``"realtime"``, ``task``);
 * ``reset`` (meta ``seed``) -> ``state``: start an episode with layout ``seed``;
 * ``read`` -> ``state``: the latest measured state;
-* ``command`` (the :class:`~fp_adapter.runtime.hybrid_controller.MotionForceCommand` fields as arrays,
+* ``command`` (the :class:`~fp_adapter.runtime.controller_types.MotionForceCommand` fields as arrays,
   :func:`command_arrays`) -> ``ok``, or ``rejected`` / ``fault`` (meta ``message``);
 * ``wait`` (meta ``after``: the tick counter of the state last seen) -> ``state``: stepped mode
   runs one tick; realtime mode returns the first state with a later tick;
@@ -45,7 +45,7 @@ from typing import Any
 
 import numpy as np
 
-from fp_adapter.runtime.hybrid_controller import MotionForceCommand
+from fp_adapter.runtime.controller_types import MotionForceCommand
 
 __all__ = ["Message", "WireError", "send_message", "recv_message", "command_arrays",
            "command_from_arrays", "MAX_MESSAGE_BYTES"]

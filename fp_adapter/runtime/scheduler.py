@@ -12,7 +12,7 @@ Three activities share one :class:`Scheduler`:
   the waypoint queue (DTW alignment by default, or a baseline of
   :mod:`fp_adapter.runtime.chunk_merging`), pops the next waypoint and gives the planner its targets; at
   every tick it samples the acceleration-continuous plan and returns one atomic
-  :class:`~fp_adapter.runtime.hybrid_controller.MotionForceCommand` (pose, twist and acceleration
+  :class:`~fp_adapter.runtime.controller_types.MotionForceCommand` (pose, twist and acceleration
   feed-forward, force frame, force axes and reference wrench together).
 
 The execution step runs inside the control thread (not in a thread of its own) so that the planner
@@ -71,14 +71,14 @@ from fp_adapter.runtime.chunk_merging import (
     WaypointQueue,
     make_merger,
 )
-from fp_adapter.runtime.dtw_alignment import DEFAULT_WINDOW, DTWWeights
-from fp_adapter.runtime.hybrid_controller import (
+from fp_adapter.runtime.controller_types import (
     DEFAULT_MAX_CONTACT_WRENCH,
     DEFAULT_STIFFNESS,
     CommandRejected,
     ControllerLimits,
     MotionForceCommand,
 )
+from fp_adapter.runtime.dtw_alignment import DEFAULT_WINDOW, DTWWeights
 from fp_adapter.runtime.planning import PlannerLimits, make_planner, retime_path
 from fp_adapter.runtime.policies import (
     GlobalPolicy,

@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fp_adapter.runtime.hybrid_controller import CommandRejected, ControllerFault, MotionForceCommand
+from fp_adapter.runtime.controller_types import CommandRejected, ControllerFault, MotionForceCommand
 from fp_adapter.runtime.robot_interface import RobotReading
 from fp_adapter.runtime.robot_wire import Message, WireError, command_arrays, recv_message, send_message
 

@@ -13,7 +13,7 @@ from abc import ABC, abstractmethod
 
 import numpy as np
 
-from fp_adapter.runtime.hybrid_controller import MotionForceCommand
+from fp_adapter.runtime.controller_types import MotionForceCommand
 from fp_adapter.spatial import frame_with_z, matrix_to_quat
 
 __all__ = ["Expert", "MinJerk", "motion", "force_z", "frame_z"]

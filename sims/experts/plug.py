@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from fp_adapter.runtime.hybrid_controller import MotionForceCommand
+from fp_adapter.runtime.controller_types import MotionForceCommand
 from fp_adapter.spatial import axis_angle_to_matrix, matrix_to_quat, pose7_split
 from sims.experts.base import Expert, motion
 

@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from fp_adapter.runtime.hybrid_controller import MotionForceCommand
+from fp_adapter.runtime.controller_types import MotionForceCommand
 from fp_adapter.spatial import axis_angle_to_matrix, pose7_split
 from sims.experts.base import Expert, force_z, frame_z, motion
 

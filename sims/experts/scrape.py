@@ -27,7 +27,7 @@ import math
 
 import numpy as np
 
-from fp_adapter.runtime.hybrid_controller import MotionForceCommand
+from fp_adapter.runtime.controller_types import MotionForceCommand
 from fp_adapter.spatial import (
     axis_angle_to_matrix,
     pose7_split,
