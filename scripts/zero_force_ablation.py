@@ -35,7 +35,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=None, help="also write the JSON here")
     args = ap.parse_args(argv)
     from fp_adapter.atomic_io import atomic_write
-    from fp_adapter.data.demonstrations import list_episodes
+    from fp_adapter.data.reader import list_episodes
     from fp_adapter.learning.force_global_policy import (
         demo_observations,
         load_global_checkpoint,

@@ -29,7 +29,7 @@ def collect_episode(task_name: str, backend: str, seed: int, path: str | Path,
     """Run the expert once and write the episode to ``path`` (``renumber``: to the next free
     index should another writer take ``path`` meanwhile); returns a summary dict."""
     from fp_adapter import __version__
-    from fp_adapter.data.demonstrations import EpisodeWriter
+    from fp_adapter.data.writer import EpisodeWriter
     from sims.env import TaskEnv, default_cameras
     from sims.experts import make_expert
     from sims.tasks import make_task, resolve_task_name
@@ -80,8 +80,8 @@ def collect_claimed(task_name: str, backend: str, out: str | Path, seed_base: in
     episode, release the claim; the episode's summary (with ``index``). A seed outside the
     demonstration range (:data:`fp_adapter.data.seeds.DEMO_SEEDS`) is refused: held-out layouts are
     never recorded as demonstrations."""
-    from fp_adapter.data.demonstrations import episode_index
     from fp_adapter.data.recording_safety import claimed
+    from fp_adapter.data.schema import episode_index
     from fp_adapter.data.seeds import DEMO_SEEDS, seed_role
 
     with claimed(out, task_name, seed_base) as claim:

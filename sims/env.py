@@ -19,7 +19,7 @@ window of the wrench (the force-aware baselines, ``fp_adapter.learning.force_glo
 ``info``: ``stages`` (accumulated stage-wise scores), ``success``, ``phase``, ``fault``,
 ``privileged`` (object poses; for experts and metrics only), ``gt_frame``.
 
-A recorder (``fp_adapter.data.demonstrations.EpisodeWriter``) gets every 1 kHz state, every image, the
+A recorder (``fp_adapter.data.writer.EpisodeWriter``) gets every 1 kHz state, every image, the
 ground-truth frame at the control rate, stage events (``"push"``, ``"flip_partial"``, ...),
 task-phase changes as events named ``"phase:<name>"`` (the phases of the task's
 ``power_source_prior``) and the command stream: ``add_command(t, cmd, pose, target_hold)`` on the
@@ -67,7 +67,7 @@ WRENCH_HISTORY_S = 2.0  # s of the 1 kHz wrench stream kept for the observation'
 
 
 class Recorder(Protocol):
-    """What the environment feeds a demonstration writer (see ``fp_adapter.data.demonstrations``)."""
+    """What the environment feeds a demonstration writer (see ``fp_adapter.data.writer``)."""
 
     def add_state(self, t: float, tcp_pose: np.ndarray, tcp_twist: np.ndarray, wrench: np.ndarray,
                   q: np.ndarray, dq: np.ndarray, gripper: float) -> None: ...

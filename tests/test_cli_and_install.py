@@ -181,12 +181,12 @@ def test_json_errors_print_one_error_object_on_stdout(capsys):
 
 
 def test_os_errors_exit_2_with_one_line_naming_the_path(tmp_path, monkeypatch, capsys):
-    import fp_adapter.data.demonstrations as dm
+    import fp_adapter.data.inspection as inspection
 
     def denied(directory):
         raise PermissionError(13, "Permission denied", str(tmp_path / "episode_000000.h5"))
 
-    monkeypatch.setattr(dm, "inspect_dir", denied)
+    monkeypatch.setattr(inspection, "inspect_dir", denied)
     assert main(["inspect", str(tmp_path), "--json"]) == 2
     cap = capsys.readouterr()
     assert cap.err.strip() == f"fp-adapter: error: {tmp_path}/episode_000000.h5: Permission denied"
@@ -216,12 +216,12 @@ def test_atomic_write_names_the_path_of_an_os_error(tmp_path, monkeypatch):
 
 
 def test_internal_errors_are_not_user_errors(monkeypatch, capsys):
-    import fp_adapter.data.demonstrations as dm
+    import fp_adapter.data.inspection as inspection
 
     def bug(directory):
         raise TypeError("a bug")
 
-    monkeypatch.setattr(dm, "inspect_dir", bug)
+    monkeypatch.setattr(inspection, "inspect_dir", bug)
     with pytest.raises(TypeError, match="a bug"):  # the console script exits 1 with a traceback
         main(["inspect", str(ROOT), "--json"])
     assert json.loads(capsys.readouterr().out) == {"error": "a bug", "type": "TypeError"}
@@ -256,9 +256,9 @@ def _unwritable(tmp_path: Path) -> Path:
      "fp_adapter.evaluation.eval_runs:run_eval"),
     (["label", "{ro}"], "fp_adapter.frames.labelling:label_dir"),
     (["plot", "{tmp}", "--episode", "0", "--out", "{ro}/e.png"],
-     "fp_adapter.data.demonstrations:list_episodes"),
+     "fp_adapter.data.reader:list_episodes"),
     (["plot-frames", "{tmp}", "--episode", "0", "--out", "{ro}/f.png"],
-     "fp_adapter.data.demonstrations:list_episodes"),
+     "fp_adapter.data.reader:list_episodes"),
     (["report", "{tmp}", "--out", "{ro}/report.md"], "fp_adapter.evaluation.report:write_report"),
     (["wrap", str(ROOT / "plugins" / "scripted_global.py"), "--save-plugin", "{ro}/pkg"],
      "fp_adapter.evaluation.wrap:wrap"),

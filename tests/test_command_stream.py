@@ -11,7 +11,18 @@ import numpy as np
 import pytest
 
 from fp_adapter.cli import main
-from fp_adapter.data import demonstrations as dm
+from fp_adapter.data.command_stream import (
+    _COMMAND_ATTRS,
+    CommandStream,
+    episodes_without_commands,
+    require_command_streams,
+    require_commands,
+)
+from fp_adapter.data.inspection import inspect_dir
+from fp_adapter.data.labels import write_labels
+from fp_adapter.data.reader import load_episode
+from fp_adapter.data.schema import SCHEMA_VERSION, DemoFormatError, episode_filename
+from fp_adapter.data.writer import EpisodeWriter
 from fp_adapter.learning.local_dataset import PoseStream, action_targets, target_stream
 from fp_adapter.runtime.controller_types import MotionForceCommand
 from fp_adapter.spatial import axis_angle_to_matrix, frame_with_z, matrix_to_quat, quat_to_matrix
@@ -42,7 +53,7 @@ def write_episode(path: Path, duration: float = 0.5, commands: bool = True,
                   image: bool = False) -> Path:
     """1 kHz state on :func:`_tcp`, 50 Hz :func:`_press` commands (with their first-order hold),
     optionally a 15 Hz global camera."""
-    with dm.EpisodeWriter(path, META) as w:
+    with EpisodeWriter(path, META) as w:
         for k in range(int(round(duration * 1000))):
             t = k * 1e-3
             w.add_state(t, _tcp(t), [0.02, 0, 0, 0, 0, 0], np.zeros(6), np.zeros(7),
@@ -68,14 +79,14 @@ def downgrade_to_schema_1(path: Path) -> Path:
 
 @pytest.fixture(scope="module")
 def episode(tmp_path_factory) -> Path:
-    return write_episode(tmp_path_factory.mktemp("cmd") / dm.episode_filename(0))
+    return write_episode(tmp_path_factory.mktemp("cmd") / episode_filename(0))
 
 
 # -- I/O ----------------------------------------------------------------------------------------
 def test_round_trip_keeps_every_field_with_units_and_frames(episode):
-    ep = dm.load_episode(episode)
+    ep = load_episode(episode)
     c = ep.commands
-    assert ep.schema_version == dm.SCHEMA_VERSION == 3 and ep.notes == []
+    assert ep.schema_version == SCHEMA_VERSION == 3 and ep.notes == []
     assert len(c) == 25
     np.testing.assert_array_equal(c.t, np.arange(25) * 0.02)
     ref = _press(0.2)
@@ -101,7 +112,7 @@ def test_the_command_in_force_at_t_and_its_first_order_hold():
     2 cm further along x and rotated 0.1 rad about z 0.2 s later; a held row stays put."""
     R0 = DOWN
     pose0 = np.concatenate([[0.4, 0.1, 0.2], matrix_to_quat(R0)])
-    c = dm.CommandStream(
+    c = CommandStream(
         t=np.array([1.0, 2.0]), pose=np.stack([pose0, pose0]),
         twist=np.array([[0.1, 0, 0, 0, 0, 0.5]] * 2), accel=np.zeros((2, 6)),
         wrench=np.zeros((2, 6)), force_frame=np.array([[1.0, 0, 0, 0]] * 2),
@@ -121,13 +132,13 @@ def test_the_command_in_force_at_t_and_its_first_order_hold():
 
 def test_writer_requires_a_command_stream(tmp_path):
     path = tmp_path / "episode_000000.h5"
-    with pytest.raises(dm.DemoFormatError, match="missing group") as ei:
+    with pytest.raises(DemoFormatError, match="missing group") as ei:
         write_episode(path, commands=False)
     assert ei.value.field == "commands" and list(tmp_path.iterdir()) == []
 
 
 def test_add_command_names_the_wrong_field(tmp_path):
-    w = dm.EpisodeWriter(tmp_path / "episode_000000.h5", META)
+    w = EpisodeWriter(tmp_path / "episode_000000.h5", META)
     cmd = _press(0.0)
     with pytest.raises(ValueError, match=r"add_command: pose has shape \(6,\)"):
         w.add_command(0.0, cmd, pose=np.zeros(6))
@@ -142,7 +153,7 @@ def _with(name: str, index, value):
         a[index] = value
         del f[name]
         f.create_dataset(name, data=a)
-        for k, v in dm._COMMAND_ATTRS[name.split("/")[1]].items():
+        for k, v in _COMMAND_ATTRS[name.split("/")[1]].items():
             f[name].attrs[k] = v
     return fn
 
@@ -165,8 +176,8 @@ def test_load_validates_the_command_stream(episode, tmp_path, corrupt, field, re
     bad.write_bytes(episode.read_bytes())
     with h5py.File(bad, "r+") as f:
         corrupt(f)
-    with pytest.raises(dm.DemoFormatError, match=reason) as ei:
-        dm.load_episode(bad)
+    with pytest.raises(DemoFormatError, match=reason) as ei:
+        load_episode(bad)
     assert ei.value.field == field and ei.value.path == str(bad)
 
 
@@ -174,9 +185,9 @@ def test_labels_keep_the_command_stream(episode, tmp_path):
     path = tmp_path / "episode_000000.h5"
     path.write_bytes(episode.read_bytes())
     t = np.arange(0.0, 0.4, 0.02)
-    dm.write_labels(path, "x", {"t": t, "mask": np.zeros((len(t), 6), np.uint8)}, {})
-    np.testing.assert_array_equal(dm.load_episode(path).commands.pose,
-                                  dm.load_episode(episode).commands.pose)
+    write_labels(path, "x", {"t": t, "mask": np.zeros((len(t), 6), np.uint8)}, {})
+    np.testing.assert_array_equal(load_episode(path).commands.pose,
+                                  load_episode(episode).commands.pose)
 
 
 # -- migration ----------------------------------------------------------------------------------
@@ -184,23 +195,23 @@ def test_schema_1_files_load_with_a_note_and_no_command_stream(episode, tmp_path
     downgrade = tmp_path / "episode_000001.h5"
     downgrade.write_bytes(episode.read_bytes())
     downgrade_to_schema_1(downgrade)
-    ep = dm.load_episode(downgrade)
+    ep = load_episode(downgrade)
     assert ep.schema_version == 1 and ep.commands is None
     assert len(ep.notes) == 1 and "no command stream" in ep.notes[0]
     assert "--targets measured" in ep.notes[0] and "recollect" in ep.notes[0]
-    np.testing.assert_array_equal(ep.state.tcp_pose, dm.load_episode(episode).state.tcp_pose)
-    with pytest.raises(dm.DemoFormatError, match="schema 1 has no command stream") as ei:
-        dm.require_commands(ep)
+    np.testing.assert_array_equal(ep.state.tcp_pose, load_episode(episode).state.tcp_pose)
+    with pytest.raises(DemoFormatError, match="schema 1 has no command stream") as ei:
+        require_commands(ep)
     assert ei.value.field == "commands"
-    assert dm.episodes_without_commands([episode, downgrade]) == {downgrade: 1}
+    assert episodes_without_commands([episode, downgrade]) == {downgrade: 1}
     with pytest.raises(ValueError, match=r"1 of 2 episode\(s\) have no command stream"):
-        dm.require_command_streams([episode, downgrade])
-    dm.require_command_streams([episode])  # every file has one: no error
-    rep = dm.inspect_dir(tmp_path)
+        require_command_streams([episode, downgrade])
+    require_command_streams([episode])  # every file has one: no error
+    rep = inspect_dir(tmp_path)
     assert [x["file"] for x in rep["without_command_stream"]] == [downgrade.name]
     # measured targets still work on the old file; commanded ones raise the same clear error
     assert len(target_stream(ep, "measured").t) == len(ep.state.t)
-    with pytest.raises(dm.DemoFormatError, match="--targets measured"):
+    with pytest.raises(DemoFormatError, match="--targets measured"):
         target_stream(ep, "commanded")
     with pytest.raises(ValueError, match="targets must be one of"):
         target_stream(ep, "leader")
@@ -211,15 +222,15 @@ def test_a_schema_3_file_without_the_group_says_what_is_required(episode, tmp_pa
     bad.write_bytes(episode.read_bytes())
     with h5py.File(bad, "r+") as f:
         del f["commands"]
-    with pytest.raises(dm.DemoFormatError, match="required from schema 3"):
-        dm.load_episode(bad)
+    with pytest.raises(DemoFormatError, match="required from schema 3"):
+        load_episode(bad)
 
 
 @pytest.mark.parametrize("command", ["train", "train-global"])
 def test_cli_commanded_targets_on_old_demos_is_a_clear_error(tmp_path, capsys, command):
     d = tmp_path / "demos"
     d.mkdir()
-    downgrade_to_schema_1(write_episode(d / dm.episode_filename(0), image=True))
+    downgrade_to_schema_1(write_episode(d / episode_filename(0), image=True))
     rc = main([command, str(d), "--out", str(tmp_path / "ck"), "--epochs", "1"])
     err = capsys.readouterr().err
     assert rc == 2 and "no command stream" in err and "--targets measured" in err, err
@@ -231,7 +242,7 @@ def test_cli_commanded_targets_on_old_demos_is_a_clear_error(tmp_path, capsys, c
 class _Tap:
     """Forwards to an EpisodeWriter and logs the controller's pose target on every tick."""
 
-    def __init__(self, writer: dm.EpisodeWriter, env) -> None:
+    def __init__(self, writer: EpisodeWriter, env) -> None:
         self.w, self.env, self.targets = writer, env, []
 
     def add_state(self, *a) -> None:
@@ -259,7 +270,7 @@ def test_env_records_the_target_the_controller_executes_on_every_tick(tmp_path):
     from sims.tasks import make_task
 
     env = TaskEnv(make_task("plug"), "pybullet", render=False)
-    w = dm.EpisodeWriter(tmp_path / "episode_000000.h5", META)
+    w = EpisodeWriter(tmp_path / "episode_000000.h5", META)
     tap = _Tap(w, env)
     try:
         obs, _ = env.reset(seed=0, recorder=tap)
@@ -279,7 +290,7 @@ def test_env_records_the_target_the_controller_executes_on_every_tick(tmp_path):
         w.finish(True, {})
     finally:
         env.close()
-    ep = dm.load_episode(tmp_path / "episode_000000.h5")
+    ep = load_episode(tmp_path / "episode_000000.h5")
     assert len(ep.commands) == 8  # 7 accepted commands + the re-recorded one after the rejection
     np.testing.assert_allclose(ep.commands.t, np.arange(8) * 0.02, atol=1e-9)
     got = ep.commands.pose_at(ep.state.t)
@@ -297,7 +308,7 @@ def test_env_records_the_target_the_controller_executes_on_every_tick(tmp_path):
 # -- learning targets ---------------------------------------------------------------------------
 def test_commanded_action_targets_lead_by_the_commanded_offset(episode):
     """The commanded chunk is the measured one plus the 5 mm lead, in TCP(t) axes."""
-    ep = dm.load_episode(episode)
+    ep = load_episode(episode)
     s = ep.state
     meas = PoseStream.from_pose7(s.t, s.tcp_pose, s.wrench)
     t = np.array([0.1, 0.25])
@@ -313,7 +324,7 @@ def test_commanded_action_targets_lead_by_the_commanded_offset(episode):
 def test_vision_dataset_learns_commanded_or_measured_targets(tmp_path):
     from fp_adapter.learning.vision_policy import build_dataset
 
-    path = write_episode(tmp_path / dm.episode_filename(0), image=True)
+    path = write_episode(tmp_path / episode_filename(0), image=True)
     cmd = build_dataset([path], horizon=3, dt=0.1, size=16)  # commanded by default
     meas = build_dataset([path], horizon=3, dt=0.1, size=16, targets="measured")
     # the last sample's waypoints run past the episode's end (held there): compare the others

@@ -17,7 +17,13 @@ import numpy as np
 import pytest
 
 from fp_adapter import atomic_io as aio
-from fp_adapter.data import demonstrations as dm
+from fp_adapter.data import writer
+from fp_adapter.data.inspection import inspect_dir
+from fp_adapter.data.labels import load_labels, write_labels
+from fp_adapter.data.plots import plot_episode
+from fp_adapter.data.reader import list_episodes, list_temp_files, load_episode
+from fp_adapter.data.schema import SCHEMA_VERSION, DemoFormatError, episode_filename
+from fp_adapter.data.writer import EpisodeWriter
 from fp_adapter.runtime.controller_types import MotionForceCommand
 from fp_adapter.spatial import axis_angle_to_matrix, frame_with_z, matrix_to_quat
 
@@ -75,7 +81,7 @@ def write_episode(path: Path, seed: int = 0, duration: float = 2.0, jitter: bool
     m = int(duration * 15)
     t_img = np.arange(m) / 15.0 + (rng.uniform(0.0, 3e-3, m) if jitter else 0.0)
     rows = []
-    with dm.EpisodeWriter(path, _meta(seed, mass, material), image_codec=codec, **writer_kw) as w:
+    with EpisodeWriter(path, _meta(seed, mass, material), image_codec=codec, **writer_kw) as w:
         for k in range(n):
             pose, twist = _motion(t[k])
             wrench = np.array([0.3, -0.2, -10.0 - math.sin(t[k]), 0.01, -0.02, 0.0])
@@ -107,7 +113,7 @@ def write_episode(path: Path, seed: int = 0, duration: float = 2.0, jitter: bool
 
 @pytest.fixture(scope="module")
 def episode(tmp_path_factory) -> tuple[Path, dict]:
-    path = tmp_path_factory.mktemp("ep") / dm.episode_filename(0)
+    path = tmp_path_factory.mktemp("ep") / episode_filename(0)
     return path, write_episode(path)
 
 
@@ -122,8 +128,8 @@ def _copy(src: Path, dst_dir: Path, name: str = "episode_000001.h5") -> Path:
 # ---------------------------------------------------------------------------------------------
 def test_round_trip_state_meta_gt_stages(episode):
     path, src = episode
-    ep = dm.load_episode(path)
-    assert ep.schema_version == dm.SCHEMA_VERSION and ep.success
+    ep = load_episode(path)
+    assert ep.schema_version == SCHEMA_VERSION and ep.success
     assert ep.meta == json.loads(json.dumps({**_meta(0), "parameters": {
         **_meta(0)["parameters"], "friction": 0.4}}))
     assert (ep.task, ep.backend, ep.seed) == ("push_and_flip", "pybullet", 0)
@@ -150,7 +156,7 @@ def test_round_trip_state_meta_gt_stages(episode):
 
 def test_round_trip_images_png_lossless_depth_to_half_mm(episode):
     path, src = episode
-    ep = dm.load_episode(path)
+    ep = load_episode(path)
     front, wrist = ep.images("front"), ep.images("wrist")
     assert len(front) == len(wrist) == 30 and (front.height, front.width) == (96, 128)
     np.testing.assert_array_equal(front.t, src["t_img"])
@@ -176,7 +182,7 @@ def test_round_trip_images_png_lossless_depth_to_half_mm(episode):
 def test_jpeg_codec_is_lossy_but_keeps_channel_order(tmp_path):
     path = tmp_path / "episode_000000.h5"
     write_episode(path, duration=0.5, codec="jpeg", jpeg_quality=95)
-    fr = dm.load_episode(path).images("front")[3]
+    fr = load_episode(path).images("front")[3]
     diff = np.abs(fr.rgb.astype(int) - _image(3).astype(int))
     assert diff.mean() < 3.0
     # R ramps along x and B is constant 40: a BGR mix-up would put the ramp in channel 2
@@ -185,13 +191,13 @@ def test_jpeg_codec_is_lossy_but_keeps_channel_order(tmp_path):
 
 def test_state_buffer_grows_without_losing_rows(tmp_path):
     path = tmp_path / "episode_000000.h5"
-    w = dm.EpisodeWriter(path, _meta(), capacity=16)
+    w = EpisodeWriter(path, _meta(), capacity=16)
     for k in range(1000):
         pose, twist = _motion(k * 1e-3)
         w.add_state(k * 1e-3, pose, twist, np.full(6, k), np.zeros(7), np.zeros(7), 0.0)
         w.add_command(k * 1e-3, _command(pose))  # the command buffer (256 rows) grows too
     w.finish(True, {})
-    ep = dm.load_episode(path)
+    ep = load_episode(path)
     np.testing.assert_array_equal(ep.state.wrench[:, 0], np.arange(1000))
     np.testing.assert_array_equal(ep.commands.t, ep.state.t)
     np.testing.assert_allclose(ep.commands.pose[:, :3], ep.state.tcp_pose[:, :3], atol=1e-12)
@@ -202,7 +208,7 @@ def test_add_state_is_cheap(tmp_path):
     """What keeps add_state at ~2 µs (see ``fp-adapter`` benchmarks for the figure; tests assert
     no wall-clock time): no file I/O while recording, no per-row validation, and rows copied into
     a preallocated buffer that is not reallocated below its capacity."""
-    w = dm.EpisodeWriter(tmp_path / "episode_000000.h5", _meta(), capacity=4096)
+    w = EpisodeWriter(tmp_path / "episode_000000.h5", _meta(), capacity=4096)
     buf = w._state
     pose, twist = _motion(0.0)
     z6, z7 = np.zeros(6), np.zeros(7)
@@ -211,7 +217,7 @@ def test_add_state_is_cheap(tmp_path):
     w.add_state(3.0, pose, twist, np.full(6, np.nan), z7, z7, 0.0)  # checked at finish only
     assert w._state is buf and w.n_states == 3001
     assert list(tmp_path.iterdir()) == []  # nothing touched the disk
-    with pytest.raises(dm.DemoFormatError, match="row 3000"):
+    with pytest.raises(DemoFormatError, match="row 3000"):
         w.finish(True, {})
 
 
@@ -220,15 +226,15 @@ def test_add_state_is_cheap(tmp_path):
 # ---------------------------------------------------------------------------------------------
 def test_writer_rejects_bad_meta_and_existing_file(episode, tmp_path):
     with pytest.raises(ValueError, match=r"meta\.seed"):
-        dm.EpisodeWriter(tmp_path / "a.h5", {"task": "x", "backend": "b", "parameters": {}})
+        EpisodeWriter(tmp_path / "a.h5", {"task": "x", "backend": "b", "parameters": {}})
     with pytest.raises(ValueError, match=r"meta\.parameters\.k"):
-        dm.EpisodeWriter(tmp_path / "a.h5", {**_meta(), "parameters": {"k": float("nan")}})
+        EpisodeWriter(tmp_path / "a.h5", {**_meta(), "parameters": {"k": float("nan")}})
     with pytest.raises(ValueError, match="is not storable"):
-        dm.EpisodeWriter(tmp_path / "a.h5", {**_meta(), "extra": object()})
+        EpisodeWriter(tmp_path / "a.h5", {**_meta(), "extra": object()})
     with pytest.raises(FileExistsError):
-        dm.EpisodeWriter(episode[0], _meta())
+        EpisodeWriter(episode[0], _meta())
     with pytest.raises(ValueError, match=r"end with \.h5"):
-        dm.EpisodeWriter(tmp_path / "a.hdf", _meta())
+        EpisodeWriter(tmp_path / "a.hdf", _meta())
 
 
 def test_update_meta_merges_and_validates(tmp_path):
@@ -238,13 +244,13 @@ def test_update_meta_merges_and_validates(tmp_path):
     with pytest.raises(ValueError, match=r"meta\.parameters"):
         w.update_meta({"parameters": [1, 2]})
     w.finish(True, {})
-    meta = dm.load_episode(path).meta
+    meta = load_episode(path).meta
     assert meta["parameters"] == {"mass": 0.5} and meta["operator"] == "expert"
     assert meta["task"] == "push_and_flip"
 
 
 def test_add_state_names_the_wrong_field(tmp_path):
-    w = dm.EpisodeWriter(tmp_path / "episode_000000.h5", _meta())
+    w = EpisodeWriter(tmp_path / "episode_000000.h5", _meta())
     pose, twist = _motion(0.0)
     with pytest.raises(ValueError, match=r"wrench has shape \(\)"):
         w.add_state(0.0, pose, twist, 0.0, np.zeros(7), np.zeros(7), 0.0)
@@ -267,8 +273,8 @@ def test_add_state_names_the_wrong_field(tmp_path):
         w.add_state(0.0, pose, twist, np.zeros(6), np.zeros(7), np.zeros(7), 0.0)
 
 
-def _short_writer(path: Path, n: int = 50) -> dm.EpisodeWriter:
-    w = dm.EpisodeWriter(path, _meta())
+def _short_writer(path: Path, n: int = 50) -> EpisodeWriter:
+    w = EpisodeWriter(path, _meta())
     for k in range(n):
         pose, twist = _motion(k * 1e-3)
         w.add_state(k * 1e-3, pose, twist, np.zeros(6), np.zeros(7), np.zeros(7), 0.0)
@@ -289,14 +295,14 @@ def test_finish_validates_and_leaves_nothing(tmp_path, corrupt, field, reason):
     path = tmp_path / "episode_000000.h5"
     w = _short_writer(path)
     corrupt(w)
-    with pytest.raises(dm.DemoFormatError, match=reason) as ei:
+    with pytest.raises(DemoFormatError, match=reason) as ei:
         w.finish(True, {})
     assert ei.value.field == field and ei.value.path == str(path)
     assert list(tmp_path.iterdir()) == []
 
 
 def test_finish_needs_two_state_samples(tmp_path):
-    with pytest.raises(dm.DemoFormatError, match="at least 2"):
+    with pytest.raises(DemoFormatError, match="at least 2"):
         _short_writer(tmp_path / "episode_000000.h5", n=1).finish(True, {})
 
 
@@ -366,8 +372,8 @@ def test_load_rejects_corruption_naming_file_and_field(episode, tmp_path, case):
     path = _copy(episode[0], tmp_path)
     with h5py.File(path, "r+") as f:
         corrupt(f)
-    with pytest.raises(dm.DemoFormatError, match=reason) as ei:
-        dm.load_episode(path)
+    with pytest.raises(DemoFormatError, match=reason) as ei:
+        load_episode(path)
     assert ei.value.field == field
     assert str(path) in str(ei.value) and field in str(ei.value)
 
@@ -377,8 +383,8 @@ def test_load_rejects_truncated_or_foreign_file(episode, tmp_path, how):
     path = _copy(episode[0], tmp_path)
     raw = path.read_bytes()
     path.write_bytes(raw[: len(raw) // 2] if how == "truncated" else b"not hdf5 " * 100)
-    with pytest.raises(dm.DemoFormatError) as ei:
-        dm.load_episode(path)
+    with pytest.raises(DemoFormatError) as ei:
+        load_episode(path)
     assert ei.value.path == str(path) and ei.value.field == "<file>"
 
 
@@ -389,14 +395,14 @@ def test_corrupt_image_bytes_fail_on_decode_with_field(episode, tmp_path):
         data = f["cameras/front/rgb_data"][()]
         data[off[3]:off[4]] = 7
         f["cameras/front/rgb_data"][...] = data
-    seq = dm.load_episode(path).images("front")
+    seq = load_episode(path).images("front")
     seq[2]  # neighbours unaffected
-    with pytest.raises(dm.DemoFormatError, match=r"cameras/front/rgb_data\[3\]"):
+    with pytest.raises(DemoFormatError, match=r"cameras/front/rgb_data\[3\]"):
         seq[3]
 
 
 def test_error_pickles_across_processes(tmp_path):
-    e = dm.DemoFormatError(tmp_path / "x.h5", "state/t", "bad")
+    e = DemoFormatError(tmp_path / "x.h5", "state/t", "bad")
     e2 = pickle.loads(pickle.dumps(e))
     assert (e2.path, e2.field, e2.reason, str(e2)) == (e.path, e.field, e.reason, str(e))
     assert isinstance(e2, ValueError)
@@ -406,16 +412,16 @@ def test_error_pickles_across_processes(tmp_path):
 # Atomicity
 # ---------------------------------------------------------------------------------------------
 def test_exception_mid_write_leaves_no_file(tmp_path, monkeypatch):
-    orig = dm._write_episode_arrays
+    orig = writer._write_episode_arrays
 
     def boom(f, d, w):
         f.create_group("state")  # part of the file exists when the failure happens
         raise OSError("disk full")
 
-    monkeypatch.setattr(dm, "_write_episode_arrays", boom)
+    monkeypatch.setattr(writer, "_write_episode_arrays", boom)
     with pytest.raises(OSError, match="disk full"):
         _short_writer(tmp_path / "episode_000000.h5").finish(True, {})
-    monkeypatch.setattr(dm, "_write_episode_arrays", orig)
+    monkeypatch.setattr(writer, "_write_episode_arrays", orig)
     assert list(tmp_path.iterdir()) == []
 
 
@@ -436,7 +442,7 @@ def test_hard_crash_mid_write_keeps_finished_episodes(episode, tmp_path):
         import os, sys
         sys.path.insert(0, {str(REPO)!r})
         import numpy as np
-        from fp_adapter.data import demonstrations as dm
+        from fp_adapter.data import writer as dm
         def crash(f, d, w):
             f.create_dataset("state/t", data=d["state"]["t"])
             f.flush()
@@ -453,12 +459,12 @@ def test_hard_crash_mid_write_keeps_finished_episodes(episode, tmp_path):
     """)
     r = subprocess.run([sys.executable, "-c", script], capture_output=True, timeout=60)
     assert r.returncode == 17, r.stderr.decode()
-    temps = dm.list_temp_files(tmp_path)
+    temps = list_temp_files(tmp_path)
     assert len(temps) == 1 and temps[0].name.startswith(".episode_000001.h5.")
     assert not (tmp_path / "episode_000001.h5").exists()
-    assert dm.list_episodes(tmp_path) == [done]
-    dm.load_episode(done)
-    rep = dm.inspect_dir(tmp_path)
+    assert list_episodes(tmp_path) == [done]
+    load_episode(done)
+    rep = inspect_dir(tmp_path)
     assert rep["episodes"] == 1 and rep["invalid"] == [] and rep["temp_files"] == [temps[0].name]
 
 
@@ -467,11 +473,11 @@ def test_list_episodes_natural_order_ignores_temp_and_others(tmp_path):
                  ".hidden.h5", "notes.txt"):
         (tmp_path / name).write_bytes(b"")
     (tmp_path / "sub.h5").mkdir()
-    assert [p.name for p in dm.list_episodes(tmp_path)] == [
+    assert [p.name for p in list_episodes(tmp_path)] == [
         "episode_9.h5", "episode_10.h5", "episode_100.h5"]
-    assert [p.name for p in dm.list_temp_files(tmp_path)] == [".episode_2.h5.0123456789ab.tmp"]
+    assert [p.name for p in list_temp_files(tmp_path)] == [".episode_2.h5.0123456789ab.tmp"]
     with pytest.raises(FileNotFoundError):
-        dm.list_episodes(tmp_path / "missing")
+        list_episodes(tmp_path / "missing")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -480,13 +486,13 @@ def test_list_episodes_natural_order_ignores_temp_and_others(tmp_path):
 def test_inspect_measures_rates_and_summarises(tmp_path):
     for k, (mass, mat, ok) in enumerate([(0.1, "wood", True), (0.3, "foam", False),
                                          (0.2, "wood", True)]):
-        write_episode(tmp_path / dm.episode_filename(k), seed=k, mass=mass, material=mat,
+        write_episode(tmp_path / episode_filename(k), seed=k, mass=mass, material=mat,
                       success=ok)
-    bad = tmp_path / dm.episode_filename(3)
-    _copy(tmp_path / dm.episode_filename(0), tmp_path, bad.name)
+    bad = tmp_path / episode_filename(3)
+    _copy(tmp_path / episode_filename(0), tmp_path, bad.name)
     with h5py.File(bad, "r+") as f:
         _set("state/wrench", (7, 0), np.nan)(f)
-    rep = dm.inspect_dir(tmp_path)
+    rep = inspect_dir(tmp_path)
     json.dumps(rep, allow_nan=False)  # JSON-ready
     assert rep["files"] == 4 and rep["episodes"] == 3
     assert rep["success_rate"] == pytest.approx(2 / 3)
@@ -498,7 +504,7 @@ def test_inspect_measures_rates_and_summarises(tmp_path):
     assert abs(s["gt_frames"]["rate_hz"] - 50.0) < 0.5
     assert abs(s["commands"]["rate_hz"] - 50.0) < 0.5 and rep["without_command_stream"] == []
     # the rate is (n - 1) / span: n / span would read 15.5 Hz for these 30 frames in ~1.93 s
-    t = dm.load_episode(tmp_path / dm.episode_filename(0)).images("front").t
+    t = load_episode(tmp_path / episode_filename(0)).images("front").t
     per_ep = (len(t) - 1) / (t[-1] - t[0])
     assert s["cameras/front"]["rate_hz_range"][0] <= per_ep <= s["cameras/front"]["rate_hz_range"][1]
     assert s["state"]["count"] == 3 and s["state"]["duration_s"]["max"] == pytest.approx(2.0, abs=2e-3)
@@ -511,7 +517,7 @@ def test_inspect_measures_rates_and_summarises(tmp_path):
 
 
 def test_inspect_empty_dir(tmp_path):
-    rep = dm.inspect_dir(tmp_path)
+    rep = inspect_dir(tmp_path)
     assert rep["episodes"] == 0 and rep["success_rate"] is None and rep["streams"] == {}
 
 
@@ -542,21 +548,21 @@ def _sha(path: Path) -> str:
 
 def test_labels_write_load_replace(episode, tmp_path):
     path = _copy(episode[0], tmp_path)
-    before = dm.load_episode(path)
-    dm.write_labels(path, "adaptive", _labels(), PROV)
-    dm.write_labels(path, "wrench_only", _labels(fz=-5.0), {**PROV, "recovery": "wrench_only"})
-    lab = dm.load_labels(path, "adaptive")
+    before = load_episode(path)
+    write_labels(path, "adaptive", _labels(), PROV)
+    write_labels(path, "wrench_only", _labels(fz=-5.0), {**PROV, "recovery": "wrench_only"})
+    lab = load_labels(path, "adaptive")
     want = _labels()
     np.testing.assert_array_equal(lab.t, want["t"])
     np.testing.assert_array_equal(lab.arrays["R"], want["R"])
     assert lab.arrays["mask"].dtype == np.uint8 and lab.arrays["mask"][-1, 2] == 1
     assert [b.decode() for b in lab.arrays["mode"][:1]] == ["free"]
     assert lab.attrs["recovery"] == "adaptive" and lab.attrs["method"] == "adaptive"
-    assert lab.attrs["schema_version"] == dm.SCHEMA_VERSION
+    assert lab.attrs["schema_version"] == SCHEMA_VERSION
     size_once = path.stat().st_size
     for fz in (-11.0, -12.0, -13.0):  # replacement: new content, the other method untouched
-        dm.write_labels(path, "adaptive", _labels(fz=fz), PROV)
-    ep = dm.load_episode(path)
+        write_labels(path, "adaptive", _labels(fz=fz), PROV)
+    ep = load_episode(path)
     assert sorted(ep.labels) == ["adaptive", "wrench_only"]
     assert ep.labels["adaptive"].arrays["wrench_ref"][0, 2] == -13.0
     assert ep.labels["wrench_only"].arrays["wrench_ref"][0, 2] == -5.0
@@ -564,9 +570,9 @@ def test_labels_write_load_replace(episode, tmp_path):
     np.testing.assert_array_equal(ep.state.wrench, before.state.wrench)
     np.testing.assert_array_equal(ep.images("wrist")[5].rgb, before.images("wrist")[5].rgb)
     assert ep.meta == before.meta and ep.created_unix == before.created_unix
-    assert dm.list_temp_files(tmp_path) == []
+    assert list_temp_files(tmp_path) == []
     with pytest.raises(KeyError, match="present"):
-        dm.load_labels(path, "power_min")
+        load_labels(path, "power_min")
 
 
 @pytest.mark.parametrize("change, field, reason", [
@@ -586,15 +592,15 @@ def test_bad_labels_rejected_file_untouched(episode, tmp_path, change, field, re
     arrays, prov = _labels(), dict(PROV)
     change(arrays, prov)
     digest = _sha(path)
-    with pytest.raises(dm.DemoFormatError, match=reason) as ei:
-        dm.write_labels(path, "adaptive", arrays, prov)
+    with pytest.raises(DemoFormatError, match=reason) as ei:
+        write_labels(path, "adaptive", arrays, prov)
     assert ei.value.field == f"labels/adaptive/{field}".replace("/@", "@")
-    assert _sha(path) == digest and dm.list_temp_files(tmp_path) == []
+    assert _sha(path) == digest and list_temp_files(tmp_path) == []
 
 
 def test_labels_crash_before_rename_keeps_old_file(episode, tmp_path, monkeypatch):
     path = _copy(episode[0], tmp_path)
-    dm.write_labels(path, "adaptive", _labels(), PROV)
+    write_labels(path, "adaptive", _labels(), PROV)
     digest = _sha(path)
 
     def fail(tmp, final):
@@ -602,27 +608,27 @@ def test_labels_crash_before_rename_keeps_old_file(episode, tmp_path, monkeypatc
 
     monkeypatch.setattr(aio, "commit_replace", fail)
     with pytest.raises(OSError, match="power cut"):
-        dm.write_labels(path, "adaptive", _labels(fz=-20.0), PROV)
-    assert _sha(path) == digest and dm.list_temp_files(tmp_path) == []
-    assert dm.load_labels(path, "adaptive").arrays["wrench_ref"][0, 2] == -10.0
+        write_labels(path, "adaptive", _labels(fz=-20.0), PROV)
+    assert _sha(path) == digest and list_temp_files(tmp_path) == []
+    assert load_labels(path, "adaptive").arrays["wrench_ref"][0, 2] == -10.0
 
 
 def test_corrupt_labels_make_the_episode_invalid(episode, tmp_path):
     path = _copy(episode[0], tmp_path)
-    dm.write_labels(path, "adaptive", _labels(), PROV)
+    write_labels(path, "adaptive", _labels(), PROV)
     with h5py.File(path, "r+") as f:
         _set("labels/adaptive/t", 3, 0.0)(f)
-    with pytest.raises(dm.DemoFormatError, match="labels/adaptive/t"):
-        dm.load_episode(path)
-    with pytest.raises(dm.DemoFormatError, match="labels/adaptive/t"):
-        dm.load_labels(path, "adaptive")
+    with pytest.raises(DemoFormatError, match="labels/adaptive/t"):
+        load_episode(path)
+    with pytest.raises(DemoFormatError, match="labels/adaptive/t"):
+        load_labels(path, "adaptive")
 
 
 # ---------------------------------------------------------------------------------------------
 # Plot
 # ---------------------------------------------------------------------------------------------
 def test_plot_episode_writes_a_png_atomically(episode, tmp_path):
-    out = dm.plot_episode(episode[0], tmp_path / "ep0.png")
+    out = plot_episode(episode[0], tmp_path / "ep0.png")
     img = cv2.imread(str(out))
     assert img is not None and img.shape == (800, 1000, 3)
     assert len(np.unique(img.reshape(-1, 3), axis=0)) > 20  # curves and bars, not a blank page
@@ -630,6 +636,6 @@ def test_plot_episode_writes_a_png_atomically(episode, tmp_path):
     bad = _copy(episode[0], tmp_path)
     with h5py.File(bad, "r+") as f:
         del f["state/t"]
-    with pytest.raises(dm.DemoFormatError, match="state/t"):
-        dm.plot_episode(bad, tmp_path / "bad.png")
+    with pytest.raises(DemoFormatError, match="state/t"):
+        plot_episode(bad, tmp_path / "bad.png")
     assert not (tmp_path / "bad.png").exists()

@@ -7,7 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from fp_adapter.data import demonstrations as dm
+from fp_adapter.data.schema import episode_filename
+from fp_adapter.data.writer import EpisodeWriter
 from fp_adapter.evaluation.plots import (
     demo_force_band,
     force_band,
@@ -75,7 +76,7 @@ def test_force_band_rejects_bad_input():
 def _write_episode(path, seed: int, fz: float, contact_s: float, n: int = 300) -> None:
     pose = np.array([0.4, 0.0, 0.2, 1.0, 0.0, 0.0, 0.0])
     meta = {"task": "push-and-flip", "backend": "pybullet", "seed": seed, "parameters": {}}
-    with dm.EpisodeWriter(path, meta) as w:
+    with EpisodeWriter(path, meta) as w:
         for k in range(n):
             t = k * 1e-3
             f = fz if t >= contact_s - 1e-12 else 0.0
@@ -87,7 +88,7 @@ def _write_episode(path, seed: int, fz: float, contact_s: float, n: int = 300) -
 
 def test_demo_force_band_reads_episode_files(tmp_path):
     for k, (fz, tc) in enumerate([(-5.0, 0.10), (-6.0, 0.10), (-7.0, 0.05)]):
-        _write_episode(tmp_path / dm.episode_filename(k), k, fz, tc)
+        _write_episode(tmp_path / episode_filename(k), k, fz, tc)
     b = demo_force_band(tmp_path)
     assert b["n_demos"] == 3 and b["demo_dir"] == str(tmp_path)
     # Contact spans 0.199 s (two demos) and 0.249 s: ten 20 ms grid points with all three.

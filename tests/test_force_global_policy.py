@@ -13,7 +13,9 @@ import pytest
 import torch
 
 from fp_adapter.cli import main
-from fp_adapter.data.demonstrations import EpisodeWriter, episode_filename, list_episodes
+from fp_adapter.data.reader import list_episodes
+from fp_adapter.data.schema import episode_filename
+from fp_adapter.data.writer import EpisodeWriter
 from fp_adapter.learning.force_global_policy import (
     CHECKPOINT_FORMAT,
     ForceGlobalPolicy,

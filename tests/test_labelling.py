@@ -13,7 +13,8 @@ import numpy as np
 import pluggy
 import pytest
 
-from fp_adapter.data.demonstrations import load_episode, load_labels
+from fp_adapter.data.labels import load_labels
+from fp_adapter.data.reader import load_episode
 from fp_adapter.frames import power_source
 from fp_adapter.frames.labelling import (
     LabelParams,
@@ -329,7 +330,7 @@ def test_relabelling_replaces_broken_labels(demos, tmp_path):
 
     import h5py
 
-    from fp_adapter.data.demonstrations import DemoFormatError
+    from fp_adapter.data.schema import DemoFormatError
 
     path = tmp_path / "episode_000000.h5"
     shutil.copy(sorted(demos.glob("episode_*.h5"))[0], path)

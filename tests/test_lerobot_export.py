@@ -10,7 +10,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fp_adapter.data import demonstrations as dm
 from fp_adapter.data.lerobot_export import (
     ACTION_KEY,
     ENV_KEY,
@@ -22,6 +21,9 @@ from fp_adapter.data.lerobot_export import (
     hemisphere,
     image_key,
 )
+from fp_adapter.data.reader import load_episode
+from fp_adapter.data.schema import episode_filename
+from fp_adapter.data.writer import EpisodeWriter
 from fp_adapter.runtime.controller_types import MotionForceCommand
 from fp_adapter.spatial import axis_angle_to_matrix, matrix_to_quat
 
@@ -39,7 +41,7 @@ def _tcp(t: float) -> np.ndarray:
 
 def _write(path: Path, seed: int) -> Path:
     meta = {"task": "push-and-flip", "backend": "pybullet", "seed": seed, "parameters": {}}
-    with dm.EpisodeWriter(path, meta) as w:
+    with EpisodeWriter(path, meta) as w:
         for k in range(int(round(DURATION * 1000))):
             t = k * 1e-3
             wrench = [k * 1e-3, -2.0, -5.0 - seed, 0.1, 0.0, 0.01 * k]
@@ -63,12 +65,12 @@ def _write(path: Path, seed: int) -> Path:
 def demos(tmp_path_factory) -> Path:
     d = tmp_path_factory.mktemp("lerobot_demos")
     for i in range(2):
-        _write(d / dm.episode_filename(i), seed=7 + i)
+        _write(d / episode_filename(i), seed=7 + i)
     return d
 
 
 def test_frames_follow_the_documented_conventions(demos):
-    ep = dm.load_episode(demos / dm.episode_filename(0))
+    ep = load_episode(demos / episode_filename(0))
     s = ExportSettings()
     f = episode_frames(ep, s)
     t = f["fp.t"][:, 0]
@@ -128,7 +130,7 @@ def test_export_round_trips_through_lerobot_dataset(demos, tmp_path):
     deltas = {ACTION_KEY: [0.0, 0.1, 0.2], STATE_KEY: [-0.1, 0.0]}
     ds = LeRobotDataset("fp_adapter/demos", root=out, delta_timestamps=deltas)
     assert ds.fps == 10 and ds.num_episodes == 2
-    eps = [dm.load_episode(demos / dm.episode_filename(k)) for k in range(2)]
+    eps = [load_episode(demos / episode_filename(k)) for k in range(2)]
     frames = [episode_frames(ep, ExportSettings()) for ep in eps]
     assert len(ds) == sum(len(f["fp.t"]) for f in frames)
     n0 = len(frames[0]["fp.t"])

@@ -15,7 +15,10 @@ import numpy as np
 import pytest
 import torch
 
-from fp_adapter.data import demonstrations as dm
+from fp_adapter.data.labels import write_labels
+from fp_adapter.data.reader import list_episodes, load_episode
+from fp_adapter.data.schema import DemoFormatError, episode_filename
+from fp_adapter.data.writer import EpisodeWriter
 from fp_adapter.learning.local_checkpoint import (
     CONFIG_FILE,
     WEIGHTS_FILE,
@@ -86,7 +89,7 @@ def write_labelled_episode(path: Path, seed: int = 0, duration: float = 1.6) -> 
     axes: surface mode with mask z and the measured force while pressing, free before."""
     meta = {"task": "synthetic-press", "backend": "none", "seed": seed, "parameters": {}}
     n = int(round(duration * 1000))
-    with dm.EpisodeWriter(path, meta) as w:
+    with EpisodeWriter(path, meta) as w:
         for k in range(n):
             t = k * 1e-3
             f = _force(t, seed)
@@ -109,7 +112,7 @@ def write_labelled_episode(path: Path, seed: int = 0, duration: float = 1.6) -> 
     mask[contact, 2] = 1
     wref = np.full((len(t), 6), np.nan)
     wref[contact, 2] = [_force(tt, seed) for tt in t[contact]]
-    dm.write_labels(path, "synthetic", {
+    write_labels(path, "synthetic", {
         "t": t, "R": R, "rot6d": matrices_to_rot6d(R), "mask": mask, "wrench_ref": wref,
         "mode": np.where(contact, "surface", "free"),
         "power_source": np.where(contact, "dissipative", "none")}, {"frame": "world"})
@@ -130,13 +133,13 @@ def one_thread():
 def episodes(tmp_path_factory) -> Path:
     d = tmp_path_factory.mktemp("lp_demos")
     for i in range(3):
-        write_labelled_episode(d / dm.episode_filename(i), seed=i)
+        write_labelled_episode(d / episode_filename(i), seed=i)
     return d
 
 
 @pytest.fixture(scope="module")
 def dataset(episodes):
-    paths = dm.list_episodes(episodes)
+    paths = list_episodes(episodes)
     return load_dataset(paths, "synthetic", TINY.image_size, TINY.history, TINY.horizon,
                         DerivedPhi(), phi_max_age=0.3)
 
@@ -201,8 +204,8 @@ def test_dataset_targets_follow_the_labels(dataset):
 
 
 def test_derived_phi_is_the_adapters_derive_phi_of_the_demo_path(episodes):
-    path = dm.list_episodes(episodes)[0]
-    ep = dm.load_episode(path)
+    path = list_episodes(episodes)[0]
+    ep = load_episode(path)
     frames = episode_frames(ep)
     tj, phi = DerivedPhi().episode_phi(ep, frames)
     assert phi.shape == (len(ep.cameras["global"]), DerivedPhi().dim)
@@ -232,7 +235,7 @@ def test_policy_phi_runs_the_frozen_policy_per_global_frame(episodes):
                                phi=np.array([obs.t, 1.0, 2.0]))
 
     src = PolicyPhi(Policy(), "stub")
-    ep = dm.load_episode(dm.list_episodes(episodes)[0])
+    ep = load_episode(list_episodes(episodes)[0])
     tj, phi = src.episode_phi(ep, episode_frames(ep))
     assert src.dim == 3 and len(calls) == len(tj)
     np.testing.assert_allclose(phi[:, 0], tj, atol=1e-6)
@@ -247,8 +250,8 @@ def test_split_is_by_episode_and_seeded():
 
 
 def test_missing_labels_name_the_file(episodes):
-    path = dm.list_episodes(episodes)[0]
-    with pytest.raises(dm.DemoFormatError, match=rf"{path.name}: labels/adaptive: missing"):
+    path = list_episodes(episodes)[0]
+    with pytest.raises(DemoFormatError, match=rf"{path.name}: labels/adaptive: missing"):
         load_dataset([path], "adaptive", 16, 8, 4, DerivedPhi())
 
 
@@ -479,7 +482,7 @@ def test_resume_continues_to_the_same_weights(episodes, trained, tmp_path, monke
 
 # -- real-time inference ------------------------------------------------------------------------
 def _observations(path: Path, phi: np.ndarray | None, t_end: float = 1.2):
-    ep = dm.load_episode(path)
+    ep = load_episode(path)
     frames = episode_frames(ep)
     out = []
     for t in np.arange(0.0, t_end, 0.02):
@@ -491,7 +494,7 @@ def _observations(path: Path, phi: np.ndarray | None, t_end: float = 1.2):
 def test_policy_matches_the_training_features_and_caches_vision(dataset, episodes):
     net = _net(dataset, seed=2).eval()
     pol = LocalForcePolicy(net)
-    path = dm.list_episodes(episodes)[0]
+    path = list_episodes(episodes)[0]
     ep_s = dataset.episodes[0]
     i = int(np.searchsorted(ep_s.t, 1.0))
     phi = ep_s.phi[hold_index(ep_s.phi_t, np.array([ep_s.t[i]]))[0]]
@@ -520,7 +523,7 @@ def test_policy_matches_the_training_features_and_caches_vision(dataset, episode
 
 def test_policy_handles_missing_phi_and_rejects_wrong_inputs(dataset, episodes):
     pol = LocalForcePolicy(_net(dataset).eval())
-    obs = _observations(dm.list_episodes(episodes)[0], None, t_end=0.1)
+    obs = _observations(list_episodes(episodes)[0], None, t_end=0.1)
     act = pol(obs[0])  # no global chunk yet: the neutral phi
     assert np.all(np.isfinite(act.wrench)) and abs(np.linalg.norm(act.frame) - 1) < 1e-9
     with pytest.raises(ValueError, match="trained on"):
@@ -559,7 +562,7 @@ def test_bench_local_policy_keys(dataset, tmp_path):
 def test_scheduler_accepts_the_policys_output(dataset, episodes):
     from fp_adapter.runtime.scheduler import Scheduler
 
-    ep = dm.load_episode(dm.list_episodes(episodes)[0])
+    ep = load_episode(list_episodes(episodes)[0])
     frames = episode_frames(ep)
     sched = Scheduler(local_policy=LocalForcePolicy(_net(dataset).eval()),
                       obs_fn=lambda t: episode_observation(ep, frames, t))

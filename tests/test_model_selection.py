@@ -18,7 +18,7 @@ from test_local_policy import TINY, write_labelled_episode
 from test_vision_policy import SIZE, _tiny_demo
 
 from fp_adapter.cli import main
-from fp_adapter.data.demonstrations import episode_filename
+from fp_adapter.data.schema import episode_filename
 from fp_adapter.evaluation import eval_runs
 from fp_adapter.learning.local_checkpoint import (
     CONFIG_FILE,

@@ -22,8 +22,12 @@ import pytest
 
 from fp_adapter import atomic_io as aio
 from fp_adapter.cli import main as cli_main
-from fp_adapter.data import demonstrations as dm
 from fp_adapter.data import recording_safety as rs
+from fp_adapter.data.inspection import inspect_dir
+from fp_adapter.data.labels import write_labels
+from fp_adapter.data.reader import list_episodes, list_temp_files, load_episode
+from fp_adapter.data.schema import DemoFormatError, claim_path, episode_filename, episode_index
+from fp_adapter.data.writer import EpisodeWriter
 from fp_adapter.runtime.controller_types import MotionForceCommand
 
 REPO = Path(__file__).resolve().parents[1]
@@ -45,9 +49,9 @@ def _frame(k: int) -> np.ndarray:
                     axis=-1).astype(np.uint8)
 
 
-def _writer(path: Path, seed: int, task: str = "push-and-flip", **kw) -> dm.EpisodeWriter:
+def _writer(path: Path, seed: int, task: str = "push-and-flip", **kw) -> EpisodeWriter:
     """A short synthetic episode (50 ms of state, 4 frames with depth) ready to finish."""
-    w = dm.EpisodeWriter(path, {"task": task, "backend": "pybullet", "seed": int(seed),
+    w = EpisodeWriter(path, {"task": task, "backend": "pybullet", "seed": int(seed),
                                 "parameters": {"mass": 0.1 * (seed + 1)}}, **kw)
     w.add_command(0.0, MotionForceCommand(pose=POSE))
     for k in range(50):
@@ -67,26 +71,26 @@ def write_synthetic(path: Path, seed: int, **kw) -> Path:
 # Item 10: the final name is created exclusively
 # ---------------------------------------------------------------------------------------------
 def test_two_finishes_on_one_path_never_overwrite(tmp_path):
-    path = tmp_path / dm.episode_filename(0)
+    path = tmp_path / episode_filename(0)
     a, b = _writer(path, seed=1), _writer(path, seed=2)
     assert a.finish(True, {}) == path
     with pytest.raises(FileExistsError, match="not overwritten"):
         b.finish(True, {})
-    assert dm.load_episode(path).seed == 1  # the first one's data, untouched
-    assert dm.list_temp_files(tmp_path) == [] and dm.list_episodes(tmp_path) == [path]
+    assert load_episode(path).seed == 1  # the first one's data, untouched
+    assert list_temp_files(tmp_path) == [] and list_episodes(tmp_path) == [path]
 
 
 def test_renumber_takes_the_next_free_unclaimed_index(tmp_path):
-    path = tmp_path / dm.episode_filename(3)
+    path = tmp_path / episode_filename(3)
     late = _writer(path, seed=7, renumber=True)
     write_synthetic(path, seed=3)  # another writer takes index 3 meanwhile
-    write_synthetic(tmp_path / dm.episode_filename(4), seed=4)
-    dm.claim_path(tmp_path / dm.episode_filename(5)).write_text("{}")  # index 5 is claimed
+    write_synthetic(tmp_path / episode_filename(4), seed=4)
+    claim_path(tmp_path / episode_filename(5)).write_text("{}")  # index 5 is claimed
     out = late.finish(True, {})
-    assert out == late.path == tmp_path / dm.episode_filename(6)
-    assert [dm.load_episode(tmp_path / dm.episode_filename(i)).seed for i in (3, 4, 6)] == [3, 4, 7]
+    assert out == late.path == tmp_path / episode_filename(6)
+    assert [load_episode(tmp_path / episode_filename(i)).seed for i in (3, 4, 6)] == [3, 4, 7]
     with pytest.raises(ValueError, match="renumber needs"):
-        dm.EpisodeWriter(tmp_path / "take.h5", {"task": "t", "backend": "b", "seed": 0,
+        EpisodeWriter(tmp_path / "take.h5", {"task": "t", "backend": "b", "seed": 0,
                                                 "parameters": {}}, renumber=True)
 
 
@@ -114,13 +118,13 @@ def _race(directory: Path, bases: list[int], n: int) -> None:
 
 def test_claims_fill_gaps_and_seed_follows_index(tmp_path):
     for i in (0, 2):
-        write_synthetic(tmp_path / dm.episode_filename(i), seed=10 + i)
-    write_synthetic(tmp_path / dm.episode_filename(7), seed=13)  # seed 13 is taken
+        write_synthetic(tmp_path / episode_filename(i), seed=10 + i)
+    write_synthetic(tmp_path / episode_filename(7), seed=13)  # seed 13 is taken
     got = []
     for _ in range(3):
         with rs.claimed(tmp_path, "push-and-flip", 10) as c:
             got.append((c.index, c.seed))
-            assert dm.claim_path(c.path).exists()
+            assert claim_path(c.path).exists()
             write_synthetic(c.path, c.seed)
     assert got == [(1, 11), (4, 14), (5, 15)]  # gap filled; index 3 passed over (seed 13 taken)
     assert rs.list_claims(tmp_path) == []
@@ -132,25 +136,25 @@ def test_claims_fill_gaps_and_seed_follows_index(tmp_path):
 def test_racing_processes_record_distinct_seeds(tmp_path):
     _race(tmp_path, [0, 0], 3)
     _race(tmp_path, [0], 1)  # resumed
-    files = dm.list_episodes(tmp_path)
-    seeds = [dm.load_episode(p).seed for p in files]
+    files = list_episodes(tmp_path)
+    seeds = [load_episode(p).seed for p in files]
     assert len(files) == 7 and sorted(seeds) == list(range(7))
-    assert all(dm.episode_index(p) == s for p, s in zip(files, seeds, strict=True))
-    rep = dm.inspect_dir(tmp_path)
+    assert all(episode_index(p) == s for p, s in zip(files, seeds, strict=True))
+    rep = inspect_dir(tmp_path)
     assert rep["episodes"] == 7 and rep["duplicate_seeds"] == [] and rep["temp_files"] == []
     assert rs.list_claims(tmp_path) == []
 
 
 def test_racing_processes_with_different_bases_never_share_a_seed(tmp_path):
     _race(tmp_path, [0, 2, 4], 4)
-    seeds = [dm.load_episode(p).seed for p in dm.list_episodes(tmp_path)]
+    seeds = [load_episode(p).seed for p in list_episodes(tmp_path)]
     assert len(seeds) == 12 and len(set(seeds)) == 12
 
 
 def test_inspect_and_verify_flag_duplicate_seeds(tmp_path):
     for i, seed in enumerate((5, 6, 5)):
-        write_synthetic(tmp_path / dm.episode_filename(i), seed=seed)
-    assert dm.inspect_dir(tmp_path)["duplicate_seeds"] == [
+        write_synthetic(tmp_path / episode_filename(i), seed=seed)
+    assert inspect_dir(tmp_path)["duplicate_seeds"] == [
         {"task": "push-and-flip", "seed": 5, "files": ["episode_000000.h5", "episode_000002.h5"]}]
     v = rs.verify_dir(tmp_path)
     assert not v["ok"] and {p["file"] for p in v["problems"]} == {"episode_000000.h5",
@@ -172,15 +176,15 @@ def test_collect_resolves_the_alias_and_fills_a_gap_with_the_index_seed(tmp_path
 
     monkeypatch.setattr(sc, "collect_episode", fake_episode)
     for i in (0, 2):
-        write_synthetic(tmp_path / dm.episode_filename(i), seed=i)
-    stale = tmp_path / f".{dm.episode_filename(1)}.{_dead_pid()}-{aio.HOST_TAG}-0123456789ab.tmp"
+        write_synthetic(tmp_path / episode_filename(i), seed=i)
+    stale = tmp_path / f".{episode_filename(1)}.{_dead_pid()}-{aio.HOST_TAG}-0123456789ab.tmp"
     stale.write_bytes(b"x")
     res = sc.collect("flip", "pybullet", 2, tmp_path, image_size=16, progress=False)
     assert [(r["index"], r["seed"]) for r in res] == [(1, 1), (3, 3)]
     assert calls == [("push-and-flip", 1, "episode_000001.h5", True),
                      ("push-and-flip", 3, "episode_000003.h5", True)]
     assert not stale.exists() and rs.list_claims(tmp_path) == []
-    assert dm.inspect_dir(tmp_path)["duplicate_seeds"] == []
+    assert inspect_dir(tmp_path)["duplicate_seeds"] == []
     with pytest.raises(ValueError, match="unknown task 'flop'.*aliases flip"):
         sc.collect("flop", "pybullet", 1, tmp_path, progress=False)
     with pytest.raises(ValueError, match="seed 10004 .* is a validation seed"):
@@ -199,7 +203,7 @@ def _dead_pid() -> int:
 
 def test_only_stale_temp_files_and_claims_are_removed(tmp_path):
     dead, live = _dead_pid(), os.getpid()
-    name = dm.episode_filename(0)
+    name = episode_filename(0)
     files = {
         "dead writer": f".{name}.{dead}-{aio.HOST_TAG}-0123456789ab.tmp",
         "live writer": f".{name}.{live}-{aio.HOST_TAG}-0123456789ac.tmp",
@@ -213,8 +217,8 @@ def test_only_stale_temp_files_and_claims_are_removed(tmp_path):
     two_hours_ago = time.time() - 7200
     for key in ("old, live", "v1 name, old"):
         os.utime(tmp_path / files[key], (two_hours_ago, two_hours_ago))
-    claims = {"dead": dm.claim_path(tmp_path / dm.episode_filename(1)),
-              "live": dm.claim_path(tmp_path / dm.episode_filename(2))}
+    claims = {"dead": claim_path(tmp_path / episode_filename(1)),
+              "live": claim_path(tmp_path / episode_filename(2))}
     claims["dead"].write_text(json.dumps({"pid": dead, "host": aio.HOST_TAG}))
     claims["live"].write_text(json.dumps({"pid": live, "host": aio.HOST_TAG}))
     assert aio.temp_owner(tmp_path / files["dead writer"]) == (dead, aio.HOST_TAG)
@@ -232,8 +236,8 @@ def test_only_stale_temp_files_and_claims_are_removed(tmp_path):
 
 
 def test_inspect_clean_removes_stale_files(tmp_path, capsys):
-    write_synthetic(tmp_path / dm.episode_filename(0), seed=0)
-    stale = tmp_path / f".{dm.episode_filename(1)}.{_dead_pid()}-{aio.HOST_TAG}-0123456789ab.tmp"
+    write_synthetic(tmp_path / episode_filename(0), seed=0)
+    stale = tmp_path / f".{episode_filename(1)}.{_dead_pid()}-{aio.HOST_TAG}-0123456789ab.tmp"
     stale.write_bytes(b"x")
     assert main(["inspect", str(tmp_path), "--clean", "--json"]) == 0
     rep = json.loads(capsys.readouterr().out)
@@ -256,16 +260,16 @@ def _flip_byte(path: Path, dataset: str, at: int) -> None:
 
 
 def test_corrupt_image_bytes_are_found_by_the_checksums(tmp_path, capsys):
-    good = write_synthetic(tmp_path / dm.episode_filename(0), seed=0)
-    bad = write_synthetic(tmp_path / dm.episode_filename(1), seed=1)
+    good = write_synthetic(tmp_path / episode_filename(0), seed=0)
+    bad = write_synthetic(tmp_path / episode_filename(1), seed=1)
     assert main(["inspect", str(tmp_path), "--verify", "--json"]) == 0
     rep = json.loads(capsys.readouterr().out)["verify"]
     assert rep["ok"] and rep["verified"] == 2 and rep["frames"] == 8 and rep["unchecked"] == []
 
     _flip_byte(bad, "cameras/global/rgb_data", 40)
-    dm.load_episode(bad)  # images stay on disk until decoded: a plain load cannot see it
-    with pytest.raises(dm.DemoFormatError, match=r"cameras/global/rgb_data\[0\]"):
-        dm.load_episode(bad).images("global")[0]
+    load_episode(bad)  # images stay on disk until decoded: a plain load cannot see it
+    with pytest.raises(DemoFormatError, match=r"cameras/global/rgb_data\[0\]"):
+        load_episode(bad).images("global")[0]
     assert main(["inspect", str(tmp_path), "--verify", "--json"]) == 2
     rep = json.loads(capsys.readouterr().out)["verify"]
     assert not rep["ok"] and rep["verified"] == 1
@@ -274,22 +278,22 @@ def test_corrupt_image_bytes_are_found_by_the_checksums(tmp_path, capsys):
     assert main(["inspect", str(tmp_path), "--verify"]) == 2
     out = capsys.readouterr().out
     assert f"problem: {bad}: cameras/global/rgb_data" in out
-    dm.load_episode(good).images("global")[3]
+    load_episode(good).images("global")[3]
 
 
 def test_crc_catches_a_frame_that_still_decodes(tmp_path):
     """JPEG has no checksum of its own: a changed byte decodes to a wrong image. Without
     HDF5's filter (data rewritten by a foreign tool), the per-frame CRC-32 still catches it."""
-    path = write_synthetic(tmp_path / dm.episode_filename(0), seed=0, image_codec="jpeg")
+    path = write_synthetic(tmp_path / episode_filename(0), seed=0, image_codec="jpeg")
     with h5py.File(path, "r+") as f:
         off = f["cameras/global/rgb_offsets"][()]
         data = f["cameras/global/rgb_data"][()]
         data[off[3] - 20] ^= 0x01  # entropy-coded bytes of frame 2
         del f["cameras/global/rgb_data"]
         f["cameras/global/rgb_data"] = data
-    seq = dm.load_episode(path).images("global")
+    seq = load_episode(path).images("global")
     seq[1]
-    with pytest.raises(dm.DemoFormatError, match=r"rgb_data\[2\]: CRC-32 .* corrupt bytes"):
+    with pytest.raises(DemoFormatError, match=r"rgb_data\[2\]: CRC-32 .* corrupt bytes"):
         seq[2]
     rep = rs.verify_dir(tmp_path)
     assert [(p["field"], p["file"]) for p in rep["problems"]] == [
@@ -297,21 +301,21 @@ def test_crc_catches_a_frame_that_still_decodes(tmp_path):
 
 
 def test_corrupt_state_bytes_are_an_unreadable_named_dataset(tmp_path):
-    path = write_synthetic(tmp_path / dm.episode_filename(0), seed=0)
+    path = write_synthetic(tmp_path / episode_filename(0), seed=0)
     _flip_byte(path, "state/wrench", 10)
-    with pytest.raises(dm.DemoFormatError, match="state/wrench: unreadable") as ei:
-        dm.load_episode(path)
+    with pytest.raises(DemoFormatError, match="state/wrench: unreadable") as ei:
+        load_episode(path)
     assert ei.value.field == "state/wrench"
     rep = rs.verify_dir(tmp_path)
     assert not rep["ok"] and rep["problems"][0]["field"] == "state/wrench"
 
 
 def test_schema_1_files_load_and_verify_says_they_have_no_checksums(tmp_path, capsys):
-    path = write_synthetic(tmp_path / dm.episode_filename(0), seed=0)
+    path = write_synthetic(tmp_path / episode_filename(0), seed=0)
     with h5py.File(path, "r+") as f:  # what a schema-1 writer produced
         f.attrs["schema_version"] = np.int64(1)
         del f["cameras/global/rgb_crc32"], f["cameras/global/depth_crc32"]
-    ep = dm.load_episode(path)
+    ep = load_episode(path)
     assert ep.schema_version == 1 and not ep.images("global").has_checksums
     np.testing.assert_array_equal(ep.images("global")[2].rgb, _frame(2))
     assert main(["inspect", str(tmp_path), "--verify"]) == 0
@@ -320,8 +324,8 @@ def test_schema_1_files_load_and_verify_says_they_have_no_checksums(tmp_path, ca
     assert rep["ok"] and rep["unchecked"][0]["file"] == path.name
     with h5py.File(path, "r+") as f:  # a schema-2 file must carry them
         f.attrs["schema_version"] = np.int64(2)
-    with pytest.raises(dm.DemoFormatError, match="rgb_crc32: missing dataset"):
-        dm.load_episode(path)
+    with pytest.raises(DemoFormatError, match="rgb_crc32: missing dataset"):
+        load_episode(path)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -336,35 +340,35 @@ def _label_arrays(n: int = 3) -> dict:
 
 
 def test_missing_mask_is_reported_as_mask(tmp_path):
-    path = write_synthetic(tmp_path / dm.episode_filename(0), seed=0)
-    dm.write_labels(path, "adaptive", _label_arrays(), {"recovery": "adaptive"})
+    path = write_synthetic(tmp_path / episode_filename(0), seed=0)
+    write_labels(path, "adaptive", _label_arrays(), {"recovery": "adaptive"})
     with h5py.File(path, "r+") as f:
         del f["labels/adaptive/mask"]
-    with pytest.raises(dm.DemoFormatError, match="labels/adaptive/mask: missing") as ei:
-        dm.load_episode(path)
+    with pytest.raises(DemoFormatError, match="labels/adaptive/mask: missing") as ei:
+        load_episode(path)
     assert ei.value.field == "labels/adaptive/mask"
     arrays = _label_arrays()
     del arrays["mask"]
-    with pytest.raises(dm.DemoFormatError, match="labels/adaptive/mask: missing"):
-        dm.write_labels(path, "adaptive", arrays, {})
+    with pytest.raises(DemoFormatError, match="labels/adaptive/mask: missing"):
+        write_labels(path, "adaptive", arrays, {})
 
 
 def test_broken_labels_are_replaced_by_relabelling(tmp_path):
-    path = write_synthetic(tmp_path / dm.episode_filename(0), seed=0)
-    dm.write_labels(path, "adaptive", _label_arrays(), {"recovery": "adaptive"})
-    dm.write_labels(path, "twist", _label_arrays(), {"recovery": "twist"})
+    path = write_synthetic(tmp_path / episode_filename(0), seed=0)
+    write_labels(path, "adaptive", _label_arrays(), {"recovery": "adaptive"})
+    write_labels(path, "twist", _label_arrays(), {"recovery": "twist"})
     with h5py.File(path, "r+") as f:
         del f["labels/adaptive/mask"]
     fixed = _label_arrays()
     fixed["wrench_ref"][:, 2] = -7.0
-    dm.write_labels(path, "adaptive", fixed, {"recovery": "adaptive"})
-    ep = dm.load_episode(path)
+    write_labels(path, "adaptive", fixed, {"recovery": "adaptive"})
+    ep = load_episode(path)
     assert ep.labels["adaptive"].arrays["wrench_ref"][0, 2] == -7.0
     assert sorted(ep.labels) == ["adaptive", "twist"]
     with h5py.File(path, "r+") as f:  # another method's broken labels are never copied silently
         del f["labels/twist/mask"]
-    with pytest.raises(dm.DemoFormatError, match="labels/twist/mask"):
-        dm.write_labels(path, "adaptive", fixed, {"recovery": "adaptive"})
+    with pytest.raises(DemoFormatError, match="labels/twist/mask"):
+        write_labels(path, "adaptive", fixed, {"recovery": "adaptive"})
 
 
 # ---------------------------------------------------------------------------------------------
@@ -388,7 +392,7 @@ def test_two_concurrent_collects_then_a_resumed_one_leave_five_distinct_seeds(tm
                        timeout=600)
     assert r.returncode == 0, r.stderr.decode()
     rep = json.loads(r.stdout)
-    seeds = [dm.load_episode(p).seed for p in dm.list_episodes(out)]
+    seeds = [load_episode(p).seed for p in list_episodes(out)]
     assert rep["episodes"] == 5 and rep["files"] == 5 and rep["invalid"] == []
     assert sorted(seeds) == [0, 1, 2, 3, 4] and rep["duplicate_seeds"] == []
     assert rep["verify"]["ok"]

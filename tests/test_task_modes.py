@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fp_adapter.data.demonstrations import TASK_MODES
+from fp_adapter.data.schema import TASK_MODES
 from fp_adapter.frames.task_modes import (
     FREE,
     INSERTION,

@@ -11,7 +11,8 @@ import math
 import numpy as np
 import pytest
 
-from fp_adapter.data.demonstrations import inspect_dir, list_episodes, load_episode
+from fp_adapter.data.inspection import inspect_dir
+from fp_adapter.data.reader import list_episodes, load_episode
 from sims.collect import collect
 from sims.env import TaskEnv
 from sims.experts import EXPERTS, make_expert

@@ -11,7 +11,9 @@ import numpy as np
 import pytest
 
 from fp_adapter.cli import main
-from fp_adapter.data.demonstrations import EpisodeWriter, episode_filename, list_episodes
+from fp_adapter.data.reader import list_episodes
+from fp_adapter.data.schema import episode_filename
+from fp_adapter.data.writer import EpisodeWriter
 from fp_adapter.learning.local_checkpoint import rehash_checkpoint
 from fp_adapter.learning.vision_policy import (
     CheckpointError,

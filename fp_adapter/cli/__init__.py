@@ -278,7 +278,7 @@ def inspect_cmd(directory: str, verify: bool, clean: bool, stale_after_s: float,
     """
     from pathlib import Path
 
-    from fp_adapter.data.demonstrations import inspect_dir
+    from fp_adapter.data.inspection import inspect_dir
     from fp_adapter.data.recording_safety import clean_stale, verify_dir
 
     cleaned = clean_stale(directory, stale_after_s) if clean else None
@@ -341,7 +341,8 @@ def inspect_cmd(directory: str, verify: bool, clean: bool, stale_after_s: float,
 def plot_cmd(directory: str, index: int, out: str) -> None:
     """Plot force, TCP twist and the stage timeline of one episode of DIRECTORY to a PNG."""
     _check_output_file(out)
-    from fp_adapter.data.demonstrations import list_episodes, plot_episode
+    from fp_adapter.data.plots import plot_episode
+    from fp_adapter.data.reader import list_episodes
 
     episodes = list_episodes(directory)
     if index >= len(episodes):
@@ -857,7 +858,7 @@ def train_global_cmd(ctx: click.Context, demos: str, out: str, epochs: int, batc
         return
     sel = _selection_spec(ctx, "global", select, ("select_method",), method=select_method)
     if sel is not None:
-        from fp_adapter.data.demonstrations import list_episodes
+        from fp_adapter.data.reader import list_episodes
         from fp_adapter.learning.model_selection import prepare
 
         paths = list_episodes(demos, required=True)
@@ -933,7 +934,7 @@ def label_cmd(directory: str, method: str, patch_samples: int | None, evaluate: 
               help="Recovery method (the episode's stored labels of it are used if present).")
 def plot_frames_cmd(directory: str, index: int, out: str, method: str) -> None:
     """Plot recovered vs ground-truth interaction-frame axes of one episode, modes as a band."""
-    from fp_adapter.data.demonstrations import list_episodes
+    from fp_adapter.data.reader import list_episodes
     from fp_adapter.frames.labelling import plot_frames
     _check_output_file(out)
 
@@ -1012,7 +1013,7 @@ def train_cmd(ctx: click.Context, directory: str, out_dir: str, epochs: int, bat
     _check_output_dir(out_dir)
     sel = None
     if select["select_every"]:
-        from fp_adapter.data.demonstrations import list_episodes
+        from fp_adapter.data.reader import list_episodes
         from fp_adapter.learning.model_selection import (
             check_resumed_candidates,
             local_selection_policy,
@@ -1030,7 +1031,7 @@ def train_cmd(ctx: click.Context, directory: str, out_dir: str, epochs: int, bat
         _selection_spec(ctx, "local", select, ("select_policy", "select_options"))
     phi_source = None
     if global_file is not None:
-        from fp_adapter.data.demonstrations import list_episodes, load_episode
+        from fp_adapter.data.reader import list_episodes, load_episode
         from fp_adapter.evaluation.run_spec import RunSpec, build_policy
         from fp_adapter.learning.local_dataset import PolicyPhi
 

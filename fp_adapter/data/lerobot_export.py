@@ -51,7 +51,8 @@ from typing import Any
 
 import numpy as np
 
-from fp_adapter.data.demonstrations import Episode, list_episodes, load_episode, require_commands
+from fp_adapter.data.command_stream import require_commands
+from fp_adapter.data.reader import Episode, list_episodes, load_episode
 from fp_adapter.learning.local_dataset import hold_index
 from fp_adapter.spatial import matrices_to_rot6d
 

@@ -7,7 +7,7 @@ the writer's pid, host tag and time as JSON. The index is the lowest one whose e
 not exist and is not claimed, and the seed is ``seed_base + index`` ("seed follows the index");
 where that seed is already recorded for the task (a directory collected with another base) or
 claimed, the index is passed over. The episode file is created with an exclusive link
-(:meth:`fp_adapter.data.demonstrations.EpisodeWriter.finish`) before the claims are released, and a
+(:meth:`fp_adapter.data.writer.EpisodeWriter.finish`) before the claims are released, and a
 claimer checks for the file and the recorded seeds *after* creating its claims, so two processes
 can neither take one name nor record one seed. Claims are released when the episode is written
 or fails.
@@ -40,16 +40,9 @@ from typing import Any
 import h5py
 
 from fp_adapter.atomic_io import HOST_TAG, temp_owner
-from fp_adapter.data.demonstrations import (
-    CLAIM_SUFFIX,
-    DemoFormatError,
-    claim_path,
-    duplicate_seeds,
-    episode_filename,
-    list_episodes,
-    list_temp_files,
-    load_episode,
-)
+from fp_adapter.data.inspection import duplicate_seeds
+from fp_adapter.data.reader import list_episodes, list_temp_files, load_episode
+from fp_adapter.data.schema import CLAIM_SUFFIX, DemoFormatError, claim_path, episode_filename
 
 __all__ = [
     "STALE_AFTER_S",

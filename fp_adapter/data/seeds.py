@@ -39,7 +39,7 @@ def overlap(a: Iterable[int], b: Iterable[int]) -> list[int]:
 
 def episode_seeds(paths: Iterable[str | os.PathLike]) -> list[int]:
     """The sorted layout seeds of the episode files ``paths`` (the root attribute ``seed`` every
-    episode carries, see :mod:`fp_adapter.data.demonstrations`); a file without one is a
+    episode carries, see :mod:`fp_adapter.data.schema`); a file without one is a
     ``ValueError`` naming it."""
     import h5py
 

@@ -3,7 +3,7 @@
 Force traces of evaluation trials live in ``RESULTS_DIR/traces/<name>/trial_<seed>.npz``
 (arrays ``t`` (N,) s at 50 Hz, ``wrench`` (N, 6) robot on environment about the TCP in world
 axes ``[f, m]`` (N, N*m), ``authority`` (N,) int8, 1 = local force policy in charge, 0 = global).
-Demonstrations are episode files (:mod:`fp_adapter.data.demonstrations`): the 1 kHz ``/state`` stream,
+Demonstrations are episode files (:mod:`fp_adapter.data.schema`): the 1 kHz ``/state`` stream,
 ``state.t`` (s from episode start) and ``state.wrench`` in the same convention.
 
 The force band compares like with like: each demonstration's contact-force norm ``|f|`` is put
@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from fp_adapter.atomic_io import save_figure_atomic
-from fp_adapter.data.demonstrations import list_episodes, load_episode
+from fp_adapter.data.reader import list_episodes, load_episode
 from fp_adapter.evaluation.report import (
     ci95,
     group_results,

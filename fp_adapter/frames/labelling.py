@@ -17,7 +17,7 @@ distinct phase of an episode comes from the ``fp_classify_power_source`` hook (o
 with the task, the phase, ``meta["description"]`` (or ``""``), the first image of the
 ``global`` camera (or None) and the episode meta), see :mod:`fp_adapter.frames.power_source`.
 
-Labels (``/labels/<method>``, :func:`fp_adapter.data.demonstrations.write_labels`): ``R`` and
+Labels (``/labels/<method>``, :func:`fp_adapter.data.labels.write_labels`): ``R`` and
 ``rot6d`` relative to the TCP (attribute ``frame = "tcp"``), ``R_world``/``rot6d_world`` and
 ``origin`` (the TCP position, m) in the world, ``mask`` and ``wrench_ref`` (Table I, IF axes),
 ``mode``, ``power_source`` (the one the method used: the hook's answer for ``adaptive``,
@@ -61,14 +61,9 @@ import pluggy
 
 from fp_adapter import __version__
 from fp_adapter.atomic_io import save_figure_atomic
-from fp_adapter.data.demonstrations import (
-    GT_NONE,
-    DemoFormatError,
-    Episode,
-    list_episodes,
-    load_episode,
-    write_labels,
-)
+from fp_adapter.data.labels import write_labels
+from fp_adapter.data.reader import Episode, list_episodes, load_episode
+from fp_adapter.data.schema import GT_NONE, DemoFormatError
 from fp_adapter.frames.frame_baselines import FrameParams, PatchSignals, recover_frames
 from fp_adapter.frames.interaction_frame import (
     CONSTRUCTION_NAMES,

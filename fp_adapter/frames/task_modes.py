@@ -54,7 +54,7 @@ __all__ = [
 ]
 
 FREE, SURFACE, INSERTION, ROTATION = "free", "surface", "insertion", "rotation"
-MODES = (FREE, SURFACE, INSERTION, ROTATION)  # == fp_adapter.data.demonstrations.TASK_MODES
+MODES = (FREE, SURFACE, INSERTION, ROTATION)  # == fp_adapter.data.schema.TASK_MODES
 
 _NAN = float("nan")
 _FZ = "f_z"

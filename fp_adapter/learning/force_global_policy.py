@@ -393,7 +393,7 @@ def demo_observations(paths: Iterable[str | os.PathLike], camera: str = "global"
     episodes ``paths``: ``t`` (the frame's time), the measured TCP pose, twist and wrench at the
     latest state sample not after it, the last ``history_s`` s of the wrench stream, and each
     camera's latest frame not after ``t``."""
-    from fp_adapter.data.demonstrations import load_episode
+    from fp_adapter.data.reader import load_episode
     from fp_adapter.learning.vision_policy import camera_names
 
     if every < 1:
@@ -454,7 +454,7 @@ def zero_force_ablation(policy: Callable[[dict], dict], observations: list[dict]
 def _force_data(paths: list[Path], t_samples: np.ndarray, episode: np.ndarray, s: TrainSettings,
                 f: ForceSettings, bin_s: float) -> tuple[np.ndarray, np.ndarray]:
     """Raw wrench windows (S, window, 6) and contact labels (S,) of the dataset's samples."""
-    from fp_adapter.data.demonstrations import load_episode
+    from fp_adapter.data.reader import load_episode
 
     windows = np.empty((t_samples.shape[0], f.window, 6))
     labels = np.empty(t_samples.shape[0], np.float32)
@@ -481,7 +481,8 @@ def train_force_policy(demo_dir: str | os.PathLike, out_dir: str | os.PathLike,
     import torch
     from tqdm import tqdm
 
-    from fp_adapter.data.demonstrations import list_episodes, load_episode, require_command_streams
+    from fp_adapter.data.command_stream import require_command_streams
+    from fp_adapter.data.reader import list_episodes, load_episode
     from fp_adapter.data.seeds import episode_seeds
     from fp_adapter.learning.local_dataset import TARGETS
 

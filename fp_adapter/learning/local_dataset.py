@@ -49,14 +49,10 @@ import cv2
 import numpy as np
 import torch
 
-from fp_adapter.data.demonstrations import (
-    DemoFormatError,
-    Episode,
-    Labels,
-    load_episode,
-    load_labels,
-    require_commands,
-)
+from fp_adapter.data.command_stream import require_commands
+from fp_adapter.data.labels import Labels, load_labels
+from fp_adapter.data.reader import Episode, load_episode
+from fp_adapter.data.schema import DemoFormatError
 from fp_adapter.runtime.action_chunk import ActionChunk
 from fp_adapter.spatial import matrices_to_rot6d, rot6d_to_matrices, unit_quats_to_matrices
 
@@ -177,8 +173,8 @@ def action_targets(stream: PoseStream, t: np.ndarray, horizon: int,
 def target_stream(ep: Episode, targets: str) -> PoseStream:
     """The poses an action chunk is learned from, at the episode's state times: ``"commanded"``
     the command stream's pose target in force at each tick
-    (:meth:`~fp_adapter.data.demonstrations.CommandStream.pose_at`; a
-    :class:`~fp_adapter.data.demonstrations.DemoFormatError` for an episode without one, saying to
+    (:meth:`~fp_adapter.data.command_stream.CommandStream.pose_at`; a
+    :class:`~fp_adapter.data.schema.DemoFormatError` for an episode without one, saying to
     use measured targets or recollect), ``"measured"`` the recorded TCP poses."""
     s = ep.state
     if targets == "measured":

@@ -46,7 +46,8 @@ import torch
 from torch import nn
 
 from fp_adapter.atomic_io import atomic_write
-from fp_adapter.data.demonstrations import list_episodes, require_command_streams
+from fp_adapter.data.command_stream import require_command_streams
+from fp_adapter.data.reader import list_episodes
 from fp_adapter.data.seeds import episode_seeds
 from fp_adapter.learning.local_checkpoint import (
     CONFIG_FILE,

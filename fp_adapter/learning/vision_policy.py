@@ -287,7 +287,7 @@ def build_dataset(paths: list[Path], horizon: int, dt: float, size: int,
     (S, 7) measured, ``deltas`` (S, H, 6) of the ``targets`` poses (``"commanded"`` or
     ``"measured"``) relative to them, ``episode`` (S,) indices into ``paths`` and ``t`` (S,) the
     image times (s from the episode's start)."""
-    from fp_adapter.data.demonstrations import load_episode
+    from fp_adapter.data.reader import load_episode
 
     imgs, poses, deltas, epi, times = [], [], [], [], []
     for k, p in enumerate(paths):
@@ -622,7 +622,8 @@ def train_vision_policy(demo_dir: str | os.PathLike, out_dir: str | os.PathLike,
     torch = _torch()
     from tqdm import tqdm
 
-    from fp_adapter.data.demonstrations import list_episodes, load_episode, require_command_streams
+    from fp_adapter.data.command_stream import require_command_streams
+    from fp_adapter.data.reader import list_episodes, load_episode
     from fp_adapter.data.seeds import episode_seeds
     from fp_adapter.learning.local_dataset import TARGETS
     from fp_adapter.learning.model_selection import candidate_dir, candidate_epochs, check_no_candidates
