@@ -18,10 +18,10 @@ PKG = ROOT / "fp_adapter"
 
 #: Modules that may reach sims, and why. Everything else in fp_adapter must not.
 #: Keyed by the dotted module name inside fp_adapter (``plugins.builtin`` is
-#: ``fp_adapter/plugins/builtin.py``; a package by its name, ``cli`` is ``fp_adapter/cli/__init__.py``).
+#: ``fp_adapter/plugins/builtin.py``; a package by its name: ``cli`` is ``fp_adapter/cli/__init__.py``).
 SIM_FACING = {
     "plugins.builtin": "the built-in plug-in: registers sims' backends, tasks and the sim robot",
-    "cli": "sim-only commands (collect, tasks)",
+    "cli.data_commands": "sim-only commands (collect, tasks)",
     "evaluation.benchmarks": "benchmarks of the simulated controller",
     "evaluation.scheduler_replay": "replays a scheduler trace on a simulated backend",
     "evaluation.eval_runs": "the eval workers over the run builder",

@@ -1,0 +1,3 @@
+from fp_adapter.cli import main
+
+raise SystemExit(main())
