@@ -74,3 +74,14 @@ def test_the_control_loop_is_among_the_checked_modules():
             "runtime.contact_limits"} <= names
     assert set(SIM_FACING) <= {module_name(p) for p in PKG.rglob("*.py")}, \
         "an allow-list entry is stale"
+
+
+#: No module of fp_adapter is longer than this (issue 14: a layout by role, no 2000-line files).
+MAX_MODULE_LINES = 750
+
+
+@pytest.mark.parametrize("path", sorted(PKG.rglob("*.py")), ids=lambda p: str(p.relative_to(ROOT)))
+def test_no_module_is_too_long(path):
+    n = len(path.read_text().splitlines())
+    assert n <= MAX_MODULE_LINES, (f"{path.relative_to(ROOT)} has {n} lines (at most "
+                                   f"{MAX_MODULE_LINES}): split it by concern")

@@ -4,6 +4,7 @@ by :func:`test_every_hook_has_a_test`) and is documented with its exact signatur
 
 from __future__ import annotations
 
+import importlib
 import inspect
 import json
 import re
@@ -192,6 +193,31 @@ def test_every_hook_says_whether_the_first_result_wins():
 
 def _flat(text: str) -> str:
     return " ".join(text.replace("*", "").split()).lower()
+
+
+@pytest.mark.parametrize(("old", "new"), [("fp_adapter.hookspecs", "fp_adapter.plugins.hookspecs"),
+                                          ("fp_adapter.global_policy",
+                                           "fp_adapter.plugins.global_policy")])
+def test_the_paths_plugins_import_re_export_the_same_objects(old, new):
+    """Users' plug-ins import ``fp_adapter.hookspecs`` and ``fp_adapter.global_policy``: they
+    re-export every public name of the modules under ``fp_adapter.plugins``, as the same objects
+    (pluggy's markers included, so a hookimpl marked through either path is this project's)."""
+    old_mod, new_mod = importlib.import_module(old), importlib.import_module(new)
+    assert old_mod.__all__ == new_mod.__all__
+    for name in new_mod.__all__:
+        assert getattr(old_mod, name) is getattr(new_mod, name), name
+    if old == "fp_adapter.hookspecs":
+        assert old_mod.hookimpl.project_name == old_mod.hookspec.project_name == hookspecs.PROJECT
+        assert set(HOOKS) <= set(old_mod.__all__)
+
+        class OldPath:
+            @old_mod.hookimpl
+            def fp_register_tasks(self, register):
+                pass
+
+        pm = make_plugin_manager(autoload=False)
+        pm.register(OldPath(), name="old-path")
+        assert "old-path" in [i.plugin_name for i in pm.hook.fp_register_tasks.get_hookimpls()]
 
 
 # -- one test per hook ----------------------------------------------------------------------------
