@@ -26,7 +26,8 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without install
+# this checkout's fp_adapter first; sims/ imports as fp_adapter_sims once installed (make install)
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from fp_adapter.evaluation.eval_runs import run_eval, stage_line, summary_view, write_results  # noqa: E402
 from fp_adapter.evaluation.run_spec import RunSpec  # noqa: E402
@@ -40,7 +41,7 @@ def train_local(work: Path, episodes: int = 16, epochs: int = 4, workers: int = 
     frames) and train a local force policy for ``epochs``; returns the checkpoint directory."""
     from fp_adapter.frames.labelling import label_dir
     from fp_adapter.learning.training import TrainConfig, train
-    from sims.collect import collect
+    from fp_adapter_sims.collect import collect
 
     demos, ck = work / "demos", work / "local_ck"
     if not any(demos.glob("episode_*.h5")):

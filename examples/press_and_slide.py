@@ -26,13 +26,14 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without install
+# this checkout's fp_adapter first; sims/ imports as fp_adapter_sims once installed (make install)
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from fp_adapter.runtime.controller_types import MotionForceCommand
 from fp_adapter.runtime.hybrid_controller import HybridForcePositionController  # noqa: E402
 from fp_adapter.runtime.robot_model import RobotModel  # noqa: E402
 from fp_adapter.spatial import frame_with_z, matrix_to_quat  # noqa: E402
-from sims.scenes import make_backend, press_surface  # noqa: E402
+from fp_adapter_sims.scenes import make_backend, press_surface  # noqa: E402
 
 FORCE_AXIS_Z = (False, False, True, False, False, False)
 

@@ -31,14 +31,15 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without install
+# this checkout's fp_adapter first; sims/ imports as fp_adapter_sims once installed (make install)
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from fp_adapter.runtime.controller_types import MotionForceCommand
 from fp_adapter.runtime.hybrid_controller import HybridForcePositionController
 from fp_adapter.runtime.robot_model import RobotModel  # noqa: E402
 from fp_adapter.spatial import matrix_to_quat  # noqa: E402
-from sims.robot import HOME_Q  # noqa: E402
-from sims.scenes import make_backend  # noqa: E402
+from fp_adapter_sims.robot import HOME_Q  # noqa: E402
+from fp_adapter_sims.scenes import make_backend  # noqa: E402
 
 DOWN = np.diag([1.0, -1.0, -1.0])  # tool z pointing down, tool x along world x
 JUMPS = {

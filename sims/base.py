@@ -19,7 +19,7 @@ from numba import njit
 
 from fp_adapter.data.camera import CameraImage
 from fp_adapter.spatial import cross3, pose7_from
-from sims.robot import HOME_Q, PROBE, TOOL_LINK, ToolSpec, build_robot_urdf, joint_limits
+from fp_adapter_sims.robot import HOME_Q, PROBE, TOOL_LINK, ToolSpec, build_robot_urdf, joint_limits
 
 __all__ = ["Backend", "ObjectSpec", "CameraSpec", "RobotState", "BackendConfig",
            "ft_to_tcp_wrench", "GRAVITY", "ROBOT_LINKS"]
@@ -120,7 +120,7 @@ class RobotState:
 class BackendConfig:
     """Settings common to all backends. ``ft_noise`` is the std of white noise added to the F/T
     reading (N for force, N*m for moment), ``seed`` seeds it; ``visuals`` as in
-    :func:`sims.robot.build_robot_urdf`."""
+    :func:`fp_adapter_sims.robot.build_robot_urdf`."""
 
     tool: ToolSpec = PROBE
     dt: float = 1e-3
@@ -164,8 +164,8 @@ def _torque_ok(tau: np.ndarray, tau_max: np.ndarray) -> bool:  # pragma: no cove
 
 
 class Backend(ABC):
-    """One simulated arm in one scene. Subclasses: ``sims.pybullet_backend.PyBulletBackend`` and
-    ``sims.sapien_backend.SapienBackend``.
+    """One simulated arm in one scene. Subclasses: ``fp_adapter_sims.pybullet_backend.PyBulletBackend``
+    and ``fp_adapter_sims.sapien_backend.SapienBackend``.
 
     Life cycle: construct with a :class:`BackendConfig`, :meth:`add_object` the scene, then
     :meth:`reset`; per 1 kHz tick :meth:`read` then :meth:`step` with joint torques.

@@ -30,9 +30,9 @@ def collect_episode(task_name: str, backend: str, seed: int, path: str | Path,
     index should another writer take ``path`` meanwhile); returns a summary dict."""
     from fp_adapter import __version__
     from fp_adapter.data.writer import EpisodeWriter
-    from sims.env import TaskEnv, default_cameras
-    from sims.experts import make_expert
-    from sims.tasks import make_task, resolve_task_name
+    from fp_adapter_sims.env import TaskEnv, default_cameras
+    from fp_adapter_sims.experts import make_expert
+    from fp_adapter_sims.tasks import make_task, resolve_task_name
 
     t0 = time.perf_counter()
     task_name = resolve_task_name(task_name)
@@ -111,7 +111,7 @@ def collect(task_name: str, backend: str, episodes: int, out: str | Path, seed: 
     from tqdm import tqdm
 
     from fp_adapter.data.recording_safety import clean_stale
-    from sims.tasks import resolve_task_name
+    from fp_adapter_sims.tasks import resolve_task_name
 
     task_name = resolve_task_name(task_name)
     if backend not in ("pybullet", "sapien"):

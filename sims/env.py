@@ -53,10 +53,10 @@ from fp_adapter.runtime.controller_types import CommandRejected, ControllerFault
 from fp_adapter.runtime.hybrid_controller import HybridForcePositionController
 from fp_adapter.runtime.robot_model import RobotModel
 from fp_adapter.spatial import matrix_to_quat
-from sims.base import ROBOT_LINKS, Backend, CameraSpec
-from sims.robot import HOME_Q
-from sims.scenes import make_backend
-from sims.tasks.base import GTFrame, Task
+from fp_adapter_sims.base import ROBOT_LINKS, Backend, CameraSpec
+from fp_adapter_sims.robot import HOME_Q
+from fp_adapter_sims.scenes import make_backend
+from fp_adapter_sims.tasks.base import GTFrame, Task
 
 __all__ = ["TaskEnv", "Recorder", "Disturbance", "default_cameras", "CONTACT_TRIGGER_N",
            "WRENCH_HISTORY_S"]
@@ -101,8 +101,8 @@ def default_cameras(width: int = 128, height: int = 128, depth: bool = False) ->
 @dataclass(frozen=True)
 class Disturbance:
     """A scripted external push on the arm: ``force`` (N, world axes) on robot link ``link`` (one
-    of :data:`sims.base.ROBOT_LINKS`; default the Panda's forearm ``panda_link5``), at the link's
-    centre of mass, for ``duration_s`` seconds starting ``delay_s`` seconds after ``trigger``:
+    of :data:`fp_adapter_sims.base.ROBOT_LINKS`; default the Panda's forearm ``panda_link5``), at the
+    link's centre of mass, for ``duration_s`` seconds starting ``delay_s`` seconds after ``trigger``:
 
     * ``"contact"``: the first tick at which the measured contact force (norm of the F/T force)
       exceeds :data:`CONTACT_TRIGGER_N`;
@@ -153,8 +153,8 @@ class TaskEnv:
                  ft_noise: tuple[float, float] = (0.05, 0.002), render: bool = True,
                  backend_factory=None, disturbance: Disturbance | None = None) -> None:
         """``backend_factory(**BackendConfig fields) -> Backend`` overrides the built-in
-        ``sims.scenes.make_backend(backend, ...)`` (a backend plug-in); ``disturbance``: a scripted
-        push in every episode (see :meth:`set_disturbance`)."""
+        ``fp_adapter_sims.scenes.make_backend(backend, ...)`` (a backend plug-in); ``disturbance``: a
+        scripted push in every episode (see :meth:`set_disturbance`)."""
         self.task = task
         self.backend_name = backend
         self.backend_factory = backend_factory

@@ -28,7 +28,7 @@ from numba import njit
 
 from fp_adapter.data.camera import CameraImage
 from fp_adapter.spatial import cross3, quat_from_xyzw, quat_to_matrix, quat_to_xyzw
-from sims.base import (
+from fp_adapter_sims.base import (
     GRAVITY,
     ROBOT_LINKS,
     Backend,
@@ -36,8 +36,8 @@ from sims.base import (
     ObjectSpec,
     RobotState,
 )
-from sims.render import add_pybullet_visual, camera_pose, render_pybullet
-from sims.robot import ARM_JOINTS, FT_JOINT
+from fp_adapter_sims.render import add_pybullet_visual, camera_pose, render_pybullet
+from fp_adapter_sims.robot import ARM_JOINTS, FT_JOINT
 
 __all__ = ["PyBulletBackend"]
 
@@ -51,7 +51,8 @@ def _convert_ft(raw, tcp_local, mass, gravity):  # pragma: no cover - compiled
 
     ``raw`` = tool-link quaternion ``[x, y, z, w]`` | link-frame origin | centre of mass | joint
     reaction (force, moment about the centre of mass, link axes). Returns the flange rotation,
-    position and :func:`sims.base.ft_to_tcp_wrench` of the reading (the tests check the two agree).
+    position and :func:`fp_adapter_sims.base.ft_to_tcp_wrench` of the reading (the tests check the two
+    agree).
     """
     n = np.sqrt(raw[0] ** 2 + raw[1] ** 2 + raw[2] ** 2 + raw[3] ** 2)
     x, y, z, w = raw[0] / n, raw[1] / n, raw[2] / n, raw[3] / n

@@ -14,8 +14,8 @@ import numpy as np
 
 from fp_adapter.data.camera import CameraImage
 from fp_adapter.spatial import matrix_to_quat, pose7_split, quat_to_xyzw
-from sims.base import CameraSpec, ObjectSpec
-from sims.robot import ARM_JOINTS, ToolSpec, build_robot_urdf
+from fp_adapter_sims.base import CameraSpec, ObjectSpec
+from fp_adapter_sims.robot import ARM_JOINTS, ToolSpec, build_robot_urdf
 
 __all__ = ["camera_pose", "render_pybullet", "MirrorRenderer", "add_pybullet_visual"]
 

@@ -1,8 +1,8 @@
 """A simulated robot served over a loopback socket (the server of ``fp_adapter.runtime.robot_wire``).
 
-``python -m sims.robot_server --task flip --mode realtime --port 0`` builds a task environment,
-prints ``LISTENING <port>`` on stdout and serves one client at a time: its control connection
-(state, commands, ticks) and its observation connection (images). The arm runs the project's
+``python -m fp_adapter_sims.robot_server --task flip --mode realtime --port 0`` builds a task
+environment, prints ``LISTENING <port>`` on stdout and serves one client at a time: its control
+connection (state, commands, ticks) and its observation connection (images). The arm runs the project's
 1 kHz hybrid force-position controller, as a real arm runs its vendor's; the client's commands go
 to it unchanged.
 

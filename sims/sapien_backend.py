@@ -1,7 +1,7 @@
 """SAPIEN 3 backend (CPU PhysX): 1 kHz torque control, a fixed-joint F/T sensor at the flange.
 
-The counterpart of :mod:`sims.pybullet_backend`, with the same semantics at the
-:class:`sims.base.Backend` boundary. Engine facts this module handles (each checked in
+The counterpart of :mod:`fp_adapter_sims.pybullet_backend`, with the same semantics at the
+:class:`fp_adapter_sims.base.Backend` boundary. Engine facts this module handles (each checked in
 ``tests/test_sapien_backend.py``):
 
 * The scene is ``sapien.Scene([PhysxCpuSystem()])``: a plain ``sapien.Scene()`` also creates a
@@ -81,9 +81,10 @@ The counterpart of :mod:`sims.pybullet_backend`, with the same semantics at the
   within 2 cm.
 * ``add_force_at_point`` / ``add_force_torque`` on a link accumulate into PhysX's force buffer,
   which each ``scene.step()`` consumes and clears: :meth:`apply_link_force` acts for one step.
-* Rendering: without a render device SAPIEN cannot draw; a :class:`sims.render.MirrorRenderer`
-  (visual-only PyBullet copy, TinyRenderer) is posed from SAPIEN's joints and object poses. Where a
-  SAPIEN ``RenderSystem`` can be created, a SAPIEN camera is used instead.
+* Rendering: without a render device SAPIEN cannot draw; a
+  :class:`fp_adapter_sims.render.MirrorRenderer` (visual-only PyBullet copy, TinyRenderer) is posed from
+  SAPIEN's joints and object poses. Where a SAPIEN ``RenderSystem`` can be created, a SAPIEN camera is
+  used instead.
   :attr:`SapienBackend.renderer_name` says which.
 * Quaternions: SAPIEN is ``[w, x, y, z]`` like the library; no conversion needed.
 
@@ -105,7 +106,7 @@ import numpy as np
 
 from fp_adapter.data.camera import CameraImage
 from fp_adapter.spatial import cross3, frame_with_z, matrix_to_quat, pose7_split, quat_to_matrix
-from sims.base import (
+from fp_adapter_sims.base import (
     GRAVITY,
     ROBOT_LINKS,
     Backend,
@@ -114,8 +115,8 @@ from sims.base import (
     RobotState,
     ft_to_tcp_wrench,
 )
-from sims.render import MirrorRenderer, camera_pose
-from sims.robot import ARM_JOINTS, FT_JOINT, TOOL_LINK
+from fp_adapter_sims.render import MirrorRenderer, camera_pose
+from fp_adapter_sims.robot import ARM_JOINTS, FT_JOINT, TOOL_LINK
 
 __all__ = ["SapienBackend", "sapien_render_available"]
 

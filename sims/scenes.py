@@ -1,4 +1,5 @@
-"""Small scenes shared by examples, benchmarks and tests (the paper's tasks live in ``sims.tasks``)."""
+"""Small scenes shared by examples, benchmarks and tests (the paper's tasks live in
+``fp_adapter_sims.tasks``)."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ import math
 import numpy as np
 
 from fp_adapter.spatial import axis_angle_to_matrix, matrix_to_quat
-from sims.base import Backend, ObjectSpec
+from fp_adapter_sims.base import Backend, ObjectSpec
 
 __all__ = ["SURFACE_HALF", "press_surface", "make_backend"]
 
@@ -39,15 +40,15 @@ def press_surface(center=(0.55, 0.0, 0.10), tilt_deg: float = 0.0, stiffness: fl
 
 def make_backend(name: str, **config_kw) -> Backend:
     """Construct a backend by name (``pybullet`` or ``sapien``) with a ``BackendConfig``."""
-    from sims.base import BackendConfig
+    from fp_adapter_sims.base import BackendConfig
 
     cfg = BackendConfig(**config_kw)
     if name == "pybullet":
-        from sims.pybullet_backend import PyBulletBackend
+        from fp_adapter_sims.pybullet_backend import PyBulletBackend
 
         return PyBulletBackend(cfg)
     if name == "sapien":
-        from sims.sapien_backend import SapienBackend
+        from fp_adapter_sims.sapien_backend import SapienBackend
 
         return SapienBackend(cfg)
     raise ValueError(f"unknown backend {name!r}: expected 'pybullet' or 'sapien'")

@@ -6,7 +6,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from sims.base import BackendConfig
+from fp_adapter_sims.base import BackendConfig
 
 
 class JointHold:
@@ -35,7 +35,7 @@ class JointHold:
 
 @pytest.fixture
 def pybullet_backend():
-    from sims.pybullet_backend import PyBulletBackend
+    from fp_adapter_sims.pybullet_backend import PyBulletBackend
 
     be = PyBulletBackend(BackendConfig())
     yield be

@@ -13,9 +13,9 @@ import pytest
 
 from fp_adapter.runtime.robot_model import RobotModel
 from fp_adapter.spatial import axis_angle_to_matrix, matrix_to_quat, quat_to_matrix
-from sims.base import GRAVITY, BackendConfig, CameraSpec, ObjectSpec, ft_to_tcp_wrench
-from sims.robot import HOME_Q
-from sims.scenes import make_backend, press_surface
+from fp_adapter_sims.base import GRAVITY, BackendConfig, CameraSpec, ObjectSpec, ft_to_tcp_wrench
+from fp_adapter_sims.robot import HOME_Q
+from fp_adapter_sims.scenes import make_backend, press_surface
 
 BACKENDS = ["pybullet", "sapien"]
 POSTURES = [HOME_Q, HOME_Q + np.array([0.4, -0.2, 0.3, 0.3, 0.5, -0.4, 0.8]),

@@ -125,6 +125,34 @@ def test_a_plain_install_never_pulls_the_gui_opencv():
     assert "2.13.0" in SpecifierSet(torch_req[len("torch"):])  # the CPU build install.sh uses
 
 
+def test_sims_and_plugins_install_under_names_that_cannot_collide():
+    """The folders sims/ and plugins/ install as fp_adapter_sims and fp_adapter_plugins (a
+    top-level ``sims`` or ``plugins`` would clash with another project's); the package list names
+    every package folder under its installed name, and the shipped checkpoints are package data.
+    This interpreter's install resolves both names to the folders."""
+    import importlib.util
+
+    conf = _pyproject()["tool"]["setuptools"]
+    dirs = conf["package-dir"]
+    assert dirs == {"fp_adapter_sims": "sims", "fp_adapter_plugins": "plugins"}
+    folders = {"fp_adapter": "fp_adapter", **{v: k for k, v in dirs.items()}}
+    found = set()
+    for top, name in folders.items():
+        for init in (ROOT / top).rglob("__init__.py"):
+            rel = init.parent.relative_to(ROOT / top).parts
+            found.add(".".join((name, *rel)))
+    assert set(conf["packages"]) == found
+    assert not {"sims", "plugins"} & {p.split(".")[0] for p in conf["packages"]}
+    data = conf["package-data"]
+    assert set(data) == {"fp_adapter_plugins"}
+    for pattern in data["fp_adapter_plugins"]:
+        assert list((ROOT / "plugins").glob(pattern)), pattern
+    for name, folder in (("fp_adapter_sims", "sims"), ("fp_adapter_plugins", "plugins")):
+        spec = importlib.util.find_spec(name)
+        assert spec is not None, f"{name} is not installed (pip install -e .)"
+        assert Path(spec.origin).resolve() == (ROOT / folder / "__init__.py").resolve()
+
+
 def test_a_generated_plugin_package_depends_on_plain_fp_adapter(tmp_path, capsys, monkeypatch):
     import tomllib
 
@@ -137,7 +165,7 @@ def test_a_generated_plugin_package_depends_on_plain_fp_adapter(tmp_path, capsys
 
 
 def test_missing_sapien_says_how_to_install_it(monkeypatch):
-    from sims import sapien_backend
+    from fp_adapter_sims import sapien_backend
 
     monkeypatch.setitem(sys.modules, "sapien", None)  # import sapien -> ModuleNotFoundError
     with pytest.raises(RuntimeError, match=r"sapien: not installed; .*scripts/install\.sh.*"
@@ -248,7 +276,8 @@ def _unwritable(tmp_path: Path) -> Path:
 
 
 @pytest.mark.parametrize(("args", "target"), [
-    (["collect", "--task", "flip", "--episodes", "1", "--out", "{ro}/demos"], "sims.collect:collect"),
+    (["collect", "--task", "flip", "--episodes", "1", "--out", "{ro}/demos"],
+     "fp_adapter_sims.collect:collect"),
     (["train", "{tmp}", "--out", "{ro}/ck"], "fp_adapter.learning.training:train"),
     (["train-global", "{tmp}", "--out", "{ro}/ck"],
      "fp_adapter.learning.vision_policy:train_vision_policy"),

@@ -266,8 +266,8 @@ def test_env_records_the_target_the_controller_executes_on_every_tick(tmp_path):
     """pose_at(t) of the recorded stream equals the controller's own (advanced) pose target at
     each 1 kHz tick, through 50 Hz commands with a twist feed-forward and a rejected command
     (its predecessor keeps advancing)."""
-    from sims.env import TaskEnv
-    from sims.tasks import make_task
+    from fp_adapter_sims.env import TaskEnv
+    from fp_adapter_sims.tasks import make_task
 
     env = TaskEnv(make_task("plug"), "pybullet", render=False)
     w = EpisodeWriter(tmp_path / "episode_000000.h5", META)

@@ -21,8 +21,8 @@ from fp_adapter.runtime.controller_types import (
 from fp_adapter.runtime.hybrid_controller import HybridForcePositionController
 from fp_adapter.runtime.robot_model import RobotModel
 from fp_adapter.spatial import axis_angle_to_matrix, matrix_to_quat, matrix_to_rotvec
-from sims.robot import HOME_Q
-from sims.scenes import make_backend, press_surface
+from fp_adapter_sims.robot import HOME_Q
+from fp_adapter_sims.scenes import make_backend, press_surface
 
 ROOT = Path(__file__).resolve().parents[1]
 DOWN = np.diag([1.0, -1.0, -1.0])

@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 
 from fp_adapter.spatial import pose7_split
-from sims.base import ROBOT_LINKS
-from sims.env import Disturbance, TaskEnv
-from sims.experts.base import motion
-from sims.scenes import make_backend
-from sims.tasks import make_task
+from fp_adapter_sims.base import ROBOT_LINKS
+from fp_adapter_sims.env import Disturbance, TaskEnv
+from fp_adapter_sims.experts.base import motion
+from fp_adapter_sims.scenes import make_backend
+from fp_adapter_sims.tasks import make_task
 
 BACKENDS = ["pybullet", "sapien"]
 
@@ -232,7 +232,7 @@ class StateLog(EventLog):
 def test_a_push_after_first_contact_and_the_expert_still_flips():
     """The robustness experiment in small: 20 N sideways on the forearm for 0.5 s, 0.5 s after the
     finger first touches the box (the trigger reads the same F/T force the recorder gets)."""
-    from sims.experts import run_expert
+    from fp_adapter_sims.experts import run_expert
 
     env = TaskEnv(make_task("push-and-flip"), "pybullet", render=False,
                   disturbance=Disturbance((0.0, 20.0, 0.0), 0.5))

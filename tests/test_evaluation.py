@@ -100,7 +100,7 @@ def test_eval_force_policy_parallel_equals_serial_and_writes_everything(tiny_ckp
 
 @pytest.mark.slow
 def test_demos_band_gives_in_band_fractions(tmp_path, capsys):
-    from sims.collect import collect
+    from fp_adapter_sims.collect import collect
 
     demos = tmp_path / "demos"
     collect("push-and-flip", "pybullet", 3, demos, seed=7, image_size=16, progress=False)

@@ -17,8 +17,8 @@ from fp_adapter.spatial import (
     matrix_to_rotvec,
     rotvec_to_matrix,
 )
-from sims.robot import HOME_Q
-from sims.scenes import make_backend, press_surface
+from fp_adapter_sims.robot import HOME_Q
+from fp_adapter_sims.scenes import make_backend, press_surface
 
 DOWN = np.diag([1.0, -1.0, -1.0])
 Q_DOWN = matrix_to_quat(DOWN)

@@ -149,7 +149,7 @@ def test_the_default_is_a_registered_builtin():
 # -- round trip on two tiny demos ----------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def demos(tmp_path_factory):
-    from sims.collect import collect
+    from fp_adapter_sims.collect import collect
 
     d = tmp_path_factory.mktemp("flip_demos")
     res = collect("push-and-flip", "pybullet", 2, d, workers=2, image_size=32, progress=False)
@@ -237,7 +237,7 @@ def test_errors_name_the_directory(tmp_path):
 
 # -- figure-level checks (slow) ---------------------------------------------------------------------
 def _collect(root, task: str, n: int = 20):
-    from sims.collect import collect
+    from fp_adapter_sims.collect import collect
 
     d = root / task
     collect(task, "pybullet", n, d, workers=2, image_size=32, progress=False)
@@ -246,14 +246,14 @@ def _collect(root, task: str, n: int = 20):
 
 @pytest.fixture(scope="module")
 def scrape_tasks():
-    """scrape-easy / scrape-hard registered for the collection if sims.tasks lacks them."""
-    from sims.experts import EXPERTS
-    from sims.tasks import TASKS
+    """scrape-easy / scrape-hard registered for the collection if fp_adapter_sims.tasks lacks them."""
+    from fp_adapter_sims.experts import EXPERTS
+    from fp_adapter_sims.tasks import TASKS
 
     added = []
     if "scrape-hard" not in TASKS:
-        from sims.experts.scrape import ScrapeExpert
-        from sims.tasks.scrape import ScrapeEasy, ScrapeHard
+        from fp_adapter_sims.experts.scrape import ScrapeExpert
+        from fp_adapter_sims.tasks.scrape import ScrapeEasy, ScrapeHard
 
         for name, cls in (("scrape-easy", ScrapeEasy), ("scrape-hard", ScrapeHard)):
             TASKS[name], EXPERTS[name] = cls, ScrapeExpert

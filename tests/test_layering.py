@@ -1,9 +1,13 @@
-"""Imports run one way: fp_adapter's runtime never imports the simulators (``sims``).
+"""Imports run one way: fp_adapter's runtime never imports the simulators.
 
 Sims are backends and tasks; the controller, the robot interface and the control loop live in
 fp_adapter, which reaches a simulator only through the plug-in registry (the built-in plug-in
 registers the sims backends, tasks and the ``sim`` robot). The check reads every module's source
 with ``ast``, so an import inside a function counts as much as one at the top.
+
+The folders ``sims/`` and ``plugins/`` install as the packages ``fp_adapter_sims`` and
+``fp_adapter_plugins`` (pyproject's ``package-dir``), so that they never clash with another
+project's ``sims`` or ``plugins``: a simulator import is an import of ``fp_adapter_sims``.
 """
 
 from __future__ import annotations
@@ -15,17 +19,19 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 PKG = ROOT / "fp_adapter"
+SIMS = "fp_adapter_sims"  # the import name of sims/
 
-#: Modules that may reach sims, and why. Everything else in fp_adapter must not.
-#: Keyed by the dotted module name inside fp_adapter (``plugins.builtin`` is
-#: ``fp_adapter/plugins/builtin.py``; a package by its name: ``cli`` is ``fp_adapter/cli/__init__.py``).
+#: Modules that may reach sims, and why. Everything else in fp_adapter must not. Keyed by the
+#: dotted module name inside fp_adapter (``plugins.builtin`` is ``fp_adapter/plugins/builtin.py``;
+#: a package by its name: ``cli`` is ``fp_adapter/cli/__init__.py``).
 SIM_FACING = {
     "plugins.builtin": "the built-in plug-in: registers sims' backends, tasks and the sim robot",
     "cli.data_commands": "sim-only commands (collect, tasks)",
     "evaluation.benchmarks": "benchmarks of the simulated controller",
     "evaluation.scheduler_replay": "replays a scheduler trace on a simulated backend",
     "evaluation.eval_runs": "the eval workers over the run builder",
-    "evaluation.run_spec": "the run builder: scripted pushes (sims.env.Disturbance), the video camera",
+    "evaluation.run_spec": "the run builder: scripted pushes (sims' env.Disturbance), the video "
+                           "camera",
     "plugins.manager": "validates task registrations against sims' Task base class",
 }
 
@@ -38,23 +44,25 @@ def module_name(path: Path) -> str:
 
 
 def sims_imports(path: Path) -> list[tuple[int, str]]:
-    """``(line, module)`` of every import of ``sims`` or a submodule in the file at ``path``."""
+    """``(line, module)`` of every import of ``fp_adapter_sims`` or a submodule in the file at
+    ``path``."""
     out = []
     for node in ast.walk(ast.parse(path.read_text(), str(path))):
         if isinstance(node, ast.Import):
             out += [(node.lineno, a.name) for a in node.names
-                    if a.name == "sims" or a.name.startswith("sims.")]
+                    if a.name == SIMS or a.name.startswith(f"{SIMS}.")]
         elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module and (
-                node.module == "sims" or node.module.startswith("sims.")):
+                node.module == SIMS or node.module.startswith(f"{SIMS}.")):
             out.append((node.lineno, node.module))
     return out
 
 
 def test_the_check_sees_imports_at_any_depth(tmp_path):
     f = tmp_path / "m.py"
-    f.write_text("import os\n\ndef f():\n    from sims.env import TaskEnv\n    import sims.tasks\n"
-                 "from fp_adapter import spatial\n")
-    assert sims_imports(f) == [(4, "sims.env"), (5, "sims.tasks")]
+    f.write_text("import os\n\ndef f():\n    from fp_adapter_sims.env import TaskEnv\n"
+                 "    import fp_adapter_sims.tasks\nfrom fp_adapter import spatial\n"
+                 "import fp_adapter_simsx\n")
+    assert sims_imports(f) == [(4, "fp_adapter_sims.env"), (5, "fp_adapter_sims.tasks")]
 
 
 RUNTIME = sorted(p for p in PKG.rglob("*.py") if module_name(p) not in SIM_FACING)

@@ -42,7 +42,7 @@ import click
 import numpy as np
 
 from fp_adapter.plugins.hookspecs import hookimpl
-from sims.tasks.push_and_flip import PushAndFlip
+from fp_adapter_sims.tasks.push_and_flip import PushAndFlip
 
 __version__ = "1.2.3"
 CALLS = {"backend": 0}
@@ -80,7 +80,7 @@ class FakeArm:
 
 
 def quiet_pybullet(**config):
-    from sims.scenes import make_backend
+    from fp_adapter_sims.scenes import make_backend
     CALLS["backend"] += 1
     config["ft_noise"] = (0.0, 0.0)
     return make_backend("pybullet", **config)
@@ -444,7 +444,7 @@ def test_check_pending_reports_unknown_hooks_and_bad_registrations(fresh):
             register("thing", object)
 
     pm.register(NotATask(), name="notatask")
-    with pytest.raises(PluginError, match="expected a subclass of sims.tasks.base.Task"):
+    with pytest.raises(PluginError, match="expected a subclass of fp_adapter_sims.tasks.base.Task"):
         check_pending(pm)
     pm.unregister(name="notatask")
     check_pending(pm)  # clean again

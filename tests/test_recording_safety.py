@@ -165,7 +165,7 @@ def test_inspect_and_verify_flag_duplicate_seeds(tmp_path):
 def test_collect_resolves_the_alias_and_fills_a_gap_with_the_index_seed(tmp_path, monkeypatch):
     """collect's claim loop, with a synthetic episode in place of the PyBullet run (the real one
     is in tests/test_tasks.py)."""
-    import sims.collect as sc
+    import fp_adapter_sims.collect as sc
 
     calls = []
 

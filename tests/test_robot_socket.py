@@ -1,6 +1,6 @@
 """A robot in another process drives a trial through the public Robot protocol.
 
-``sims.robot_server`` serves a simulated task over the loopback protocol of
+``fp_adapter_sims.robot_server`` serves a simulated task over the loopback protocol of
 ``fp_adapter.runtime.robot_wire``; the ``socket`` robot (registered by the built-in plug-in) is its
 client. In stepped mode a trial over the socket must be the same, bit for bit, as the same trial
 on ``SimRobot`` in this process; in realtime mode the server ticks at 1 kHz on its own clock and

@@ -113,7 +113,7 @@ class _Backends:
     @hookimpl
     def fp_register_backends(self, register):
         def make(**config):
-            from sims.scenes import make_backend
+            from fp_adapter_sims.scenes import make_backend
 
             self.built += 1
             return make_backend("pybullet", **config)

@@ -15,9 +15,9 @@ import pinocchio as pin
 import pytest
 
 from fp_adapter.spatial import axis_angle_to_matrix, matrix_to_quat, quat_to_matrix
-from sims.base import GRAVITY, BackendConfig, CameraSpec, ObjectSpec
-from sims.robot import HOME_Q
-from sims.scenes import make_backend
+from fp_adapter_sims.base import GRAVITY, BackendConfig, CameraSpec, ObjectSpec
+from fp_adapter_sims.robot import HOME_Q
+from fp_adapter_sims.scenes import make_backend
 
 with warnings.catch_warnings():  # "Failed to find system libvulkan" on CPU-only machines
     warnings.simplefilter("ignore")
@@ -25,7 +25,7 @@ with warnings.catch_warnings():  # "Failed to find system libvulkan" on CPU-only
                                          "(scripts/install.sh installs it)")
     import sapien.physx as px
 
-from sims.sapien_backend import SapienBackend, sapien_render_available  # noqa: E402
+from fp_adapter_sims.sapien_backend import SapienBackend, sapien_render_available  # noqa: E402
 
 POSTURES = [HOME_Q,  # tool straight down
             np.array([0.4, -0.3, 0.3, -1.9, 0.4, 1.9, 0.8]),  # tool tilted: com offset matters
@@ -491,7 +491,7 @@ def test_ft_noise_is_white_with_the_configured_std():
 
 # -- (6) cameras -----------------------------------------------------------------------------------
 def test_world_and_wrist_cameras_shapes_types_and_mirror_agrees_with_pybullet(be):
-    from sims.pybullet_backend import PyBulletBackend
+    from fp_adapter_sims.pybullet_backend import PyBulletBackend
 
     box = ObjectSpec("box", "box", (0.05, 0.05, 0.05), pose=(0.6, 0.0, 0.05, 1, 0, 0, 0),
                      mass=0.3, rgba=(0.9, 0.2, 0.2, 1.0))
@@ -549,7 +549,7 @@ def test_free_swing_matches_pinocchio_aba_and_would_not_with_sapien_defaults(be,
 
 
 def test_tool_copies_replicate_every_tool_primitive():
-    from sims.robot import Shape, ToolSpec
+    from fp_adapter_sims.robot import Shape, ToolSpec
 
     tool = ToolSpec("paddle", 0.4, (0.0, 0.0, 0.03), (1e-3, 1e-3, 1e-3),
                     (Shape("box", (0.03, 0.01, 0.02), (0.0, 0.0, 0.03), (0.0, 0.0, 0.3)),

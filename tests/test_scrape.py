@@ -15,11 +15,11 @@ import pybullet as pb
 import pytest
 
 from fp_adapter.runtime.robot_model import RobotModel
-from sims.env import TaskEnv
-from sims.experts.scrape import MAX_RETRIES, ScrapeExpert, blade_rotation
-from sims.robot import HOME_Q, SCRAPER
-from sims.scenes import make_backend
-from sims.tasks.scrape import (
+from fp_adapter_sims.env import TaskEnv
+from fp_adapter_sims.experts.scrape import MAX_RETRIES, ScrapeExpert, blade_rotation
+from fp_adapter_sims.robot import HOME_Q, SCRAPER
+from fp_adapter_sims.scenes import make_backend
+from fp_adapter_sims.tasks.scrape import (
     BLADE_HALF_WIDTH,
     HIDDEN_Z,
     V_MIN,
@@ -128,7 +128,7 @@ def test_layouts_reproducible_varied_and_json_ready():
 
 def test_start_pose_is_reachable_for_many_seeds():
     """TaskEnv solves the start pose with the model's default IK from HOME_Q: it must converge."""
-    from sims.robot import build_robot_urdf
+    from fp_adapter_sims.robot import build_robot_urdf
 
     model = RobotModel(build_robot_urdf(SCRAPER, visuals="none"), *SCRAPER.tcp_in_flange())
     task = ScrapeHard()

@@ -15,7 +15,7 @@ from fp_adapter.cli import main
 from fp_adapter.plugins.manager import import_plugin_file
 from fp_adapter.runtime.controller_types import ControllerLimits
 from fp_adapter.spatial import matrix_to_quat, pose7_from, quat_to_matrix
-from sims.tasks.scrape import ScrapeEasy, ScrapeHard, surface_frame
+from fp_adapter_sims.tasks.scrape import ScrapeEasy, ScrapeHard, surface_frame
 
 ROOT = Path(__file__).resolve().parents[1]
 PLUGIN = ROOT / "plugins" / "scripted_global.py"

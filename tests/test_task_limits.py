@@ -15,10 +15,10 @@ from fp_adapter.runtime.controller_types import (
     MotionForceCommand,
 )
 from fp_adapter.runtime.robot_interface import SimRobot
-from sims.tasks import TASKS
-from sims.tasks.base import ContactLimits
-from sims.tasks.plug import Plug
-from sims.tasks.scrape import ScrapeEasy, ScrapeHard
+from fp_adapter_sims.tasks import TASKS
+from fp_adapter_sims.tasks.base import ContactLimits
+from fp_adapter_sims.tasks.plug import Plug
+from fp_adapter_sims.tasks.scrape import ScrapeEasy, ScrapeHard
 
 
 @pytest.mark.parametrize("name", sorted(TASKS))
@@ -54,7 +54,7 @@ def test_scrape_limits_keep_the_fault_threshold_clear_of_the_band():
 
 
 def test_the_scrape_expert_commands_the_task_limits():
-    from sims.experts.scrape import ScrapeExpert
+    from fp_adapter_sims.experts.scrape import ScrapeExpert
 
     class _Env:
         def __init__(self, task):

@@ -79,7 +79,7 @@ def test_control_structure_rejects_unknown_modes():
 
 
 def test_phase_modes_cover_the_simulated_tasks_phases():
-    from sims.tasks import TASKS
+    from fp_adapter_sims.tasks import TASKS
 
     for name, cls in TASKS.items():
         for phase in cls.power_source_prior:

@@ -13,13 +13,13 @@ import pytest
 
 from fp_adapter.data.inspection import inspect_dir
 from fp_adapter.data.reader import list_episodes, load_episode
-from sims.collect import collect
-from sims.env import TaskEnv
-from sims.experts import EXPERTS, make_expert
-from sims.experts import run_expert as run_expert_episode
-from sims.tasks import TASKS, make_task
-from sims.tasks.base import StageTracker
-from sims.tasks.plug import K_LATCH, LATCH
+from fp_adapter_sims.collect import collect
+from fp_adapter_sims.env import TaskEnv
+from fp_adapter_sims.experts import EXPERTS, make_expert
+from fp_adapter_sims.experts import run_expert as run_expert_episode
+from fp_adapter_sims.tasks import TASKS, make_task
+from fp_adapter_sims.tasks.base import StageTracker
+from fp_adapter_sims.tasks.plug import K_LATCH, LATCH
 
 
 def run_expert(task_name: str, backend: str, seed: int, render: bool = False):
@@ -35,7 +35,7 @@ def run_expert(task_name: str, backend: str, seed: int, render: bool = False):
 # -- task names -----------------------------------------------------------------------------------
 def test_one_resolver_for_task_names():
     from fp_adapter.evaluation.rollout import resolve_task
-    from sims.tasks import TASK_ALIASES, resolve_task_name
+    from fp_adapter_sims.tasks import TASK_ALIASES, resolve_task_name
 
     assert resolve_task_name("flip") == "push-and-flip" == resolve_task_name("push-and-flip")
     assert type(make_task("flip")) is TASKS["push-and-flip"]

@@ -168,7 +168,8 @@ def _patched(monkeypatch) -> int:
     n = 0
     shipped = {name: getattr(mod, name) for name, (mod, _) in REFERENCE.items()}
     for modname, mod in list(sys.modules.items()):
-        if mod is None or not modname.startswith(("fp_adapter", "sims", "plugins")):
+        if mod is None or not modname.startswith((
+                "fp_adapter", "fp_adapter_sims", "fp_adapter_plugins")):
             continue
         for name, fn in shipped.items():
             if getattr(mod, name, None) is fn:

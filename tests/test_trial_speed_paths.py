@@ -24,7 +24,7 @@ from fp_adapter.runtime import action_chunk, planning, policies
 from fp_adapter.runtime.controller_types import CommandRejected, MotionForceCommand, _vec
 from fp_adapter.runtime.hybrid_controller import HybridForcePositionController
 from fp_adapter.runtime.robot_model import RobotModel
-from sims.scenes import make_backend
+from fp_adapter_sims.scenes import make_backend
 
 
 def _same(a, b) -> bool:
@@ -352,7 +352,7 @@ def test_local_policy_phi_terms_give_the_same_outputs():
 def _readable(monkeypatch) -> None:
     """Swap this round's fast paths for the readable versions in every loaded module."""
     from fp_adapter.runtime.scheduler import Scheduler
-    from sims.base import Backend
+    from fp_adapter_sims.base import Backend
 
     refs = {
         "row_dots": lambda a, b: np.array([a[i] @ b[i] for i in range(a.shape[0])]).reshape(-1),
@@ -366,7 +366,8 @@ def _readable(monkeypatch) -> None:
     }
     shipped = {name: getattr(spatial, name, None) or getattr(planning, name) for name in refs}
     for modname, mod in list(sys.modules.items()):
-        if mod is None or not modname.startswith(("fp_adapter", "sims", "plugins")):
+        if mod is None or not modname.startswith((
+                "fp_adapter", "fp_adapter_sims", "fp_adapter_plugins")):
             continue
         for name, fn in shipped.items():
             if getattr(mod, name, None) is fn:

@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 
 from fp_adapter.spatial import axis_angle_to_matrix, matrix_to_quat, pose7_split, quat_to_matrix
-from sims.env import TaskEnv
-from sims.experts import run_expert
-from sims.experts.base import motion
-from sims.scenes import make_backend
-from sims.tasks import make_task
-from sims.tasks.push_and_flip import _CYL_IN_BOX, PushAndFlip
+from fp_adapter_sims.env import TaskEnv
+from fp_adapter_sims.experts import run_expert
+from fp_adapter_sims.experts.base import motion
+from fp_adapter_sims.scenes import make_backend
+from fp_adapter_sims.tasks import make_task
+from fp_adapter_sims.tasks.push_and_flip import _CYL_IN_BOX, PushAndFlip
 
 VARIANTS = ("default", "large", "small", "cylinder", "heavy", "light", "soft", "stiff", "blue")
 

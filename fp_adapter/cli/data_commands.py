@@ -48,8 +48,8 @@ def collect(task: str, backend: str, episodes: int, out: str, seed: int, workers
     from pathlib import Path
 
     from fp_adapter.data.recording_safety import clean_stale
-    from sims.collect import collect as run_collect
-    from sims.tasks import resolve_task_name
+    from fp_adapter_sims.collect import collect as run_collect
+    from fp_adapter_sims.tasks import resolve_task_name
 
     task = resolve_task_name(task)
     _check_output_dir(out)
@@ -74,7 +74,7 @@ def tasks(as_json: bool) -> None:
 
     JSON: {task: {stages, half_credit, tool, force_band_n, duration_s, variants: {name:
     overrides}, aliases}}."""
-    from sims.tasks import TASK_ALIASES, TASKS
+    from fp_adapter_sims.tasks import TASK_ALIASES, TASKS
 
     aliases = {name: sorted(a for a, c in TASK_ALIASES.items() if c == name) for name in TASKS}
     if as_json:

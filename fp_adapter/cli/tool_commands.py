@@ -199,8 +199,8 @@ def bench_serve_cmd(policy_file: str | None, calls: int, image_size: int,
 def bench_robot_loop_cmd(seconds: float, inference_s: float, as_json: bool) -> None:
     """Jitter of the 1 kHz control loop against a robot in another process.
 
-    A realtime sims.robot_server ticks at 1 kHz on its wall clock; run_trial drives it over the
-    loopback socket with the threaded runner and a slow global policy (INFERENCE s per call)
+    A realtime fp_adapter_sims.robot_server ticks at 1 kHz on its wall clock; run_trial drives it over
+    the loopback socket with the threaded runner and a slow global policy (INFERENCE s per call)
     that sleeps or computes in Python, in a thread or in its own process. Per case: the loop's
     tick period p50 / p99 / max (ms) and the server ticks that ran without a new command.
     """

@@ -212,7 +212,7 @@ class CommandStream:
         """(N, 7) TCP pose target ``[x, y, z, qw, qx, qy, qz]`` (world, m) in force at each time
         ``t`` (s): the row's pose, advanced along its twist for ``t - t[i]`` where
         ``target_hold`` is set (``p + v dt``, ``exp(w dt) R``: the first-order hold of
-        ``sims.env``, exact at the 1 kHz ticks), the row's pose where it is not."""
+        ``fp_adapter_sims.env``, exact at the 1 kHz ticks), the row's pose where it is not."""
         from fp_adapter.runtime.action_chunk import matrices_to_quats, rotvecs_to_matrices
         from fp_adapter.spatial import unit_quats_to_matrices
 

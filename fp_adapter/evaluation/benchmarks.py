@@ -28,7 +28,7 @@ def bench_controller(backend: str = "pybullet", ticks: int = 3000, blocks: int =
     from fp_adapter.runtime.hybrid_controller import HybridForcePositionController
     from fp_adapter.runtime.robot_model import RobotModel
     from fp_adapter.spatial import frame_with_z, matrix_to_quat
-    from sims.scenes import make_backend, press_surface
+    from fp_adapter_sims.scenes import make_backend, press_surface
 
     be = make_backend(backend)
     spec, normal, along = press_surface()
@@ -334,9 +334,10 @@ def _start_rollout_load(seconds: float = 600.0):
     evaluation; returns the ``Popen`` (terminate it when done)."""
     import subprocess
     import sys
-    from pathlib import Path
 
-    script = Path(__file__).resolve().parents[2] / "plugins" / "scripted_global.py"
+    from fp_adapter.evaluation.run_spec import REFERENCE_POLICIES
+
+    script = REFERENCE_POLICIES["scripted-privileged"]
     code = ("import sys, time\n"
             "from fp_adapter.cli import main\n"
             f"end = time.monotonic() + {float(seconds)}\n"
@@ -420,8 +421,9 @@ def bench_robot_loop(seconds: float = 3.0, inference_s: float = 0.08,
                      cases: tuple[tuple[str, str], ...] = ROBOT_LOOP_CASES,
                      task: str = "push-and-flip") -> dict:
     """The 1 kHz control loop's jitter against a robot in another process: a realtime
-    ``sims.robot_server`` (1 kHz on its wall clock, no rendering) driven over the loopback socket
-    by :func:`fp_adapter.evaluation.rollout.run_trial` with the threaded runner, the global policy being
+    ``fp_adapter_sims.robot_server`` (1 kHz on its wall clock, no rendering) driven over the loopback
+    socket by :func:`fp_adapter.evaluation.rollout.run_trial` with the threaded runner, the global
+    policy being
     :class:`SlowHoldPolicy` (``inference_s`` s per call) in a thread of the loop's process or in
     its own process (:class:`fp_adapter.runtime.process_policy.ProcessPolicy`). Per case, ``seconds`` s
     of robot time after an untimed 0.3 s warm-up: the tick period's p50 / p99 / max (ms),

@@ -335,10 +335,10 @@ def run_eval(spec: RunSpec, on_trial: Callable[[dict], None] | None = None) -> d
 
 
 def _effective_disturbance(d: dict | None) -> dict | None:
-    """The push as applied: every field of ``sims.env.Disturbance``, defaults filled in."""
+    """The push as applied: every field of ``fp_adapter_sims.env.Disturbance``, defaults filled in."""
     if not d:
         return None
-    from sims.env import Disturbance
+    from fp_adapter_sims.env import Disturbance
 
     return {k: list(v) if isinstance(v, tuple) else v
             for k, v in dataclasses.asdict(Disturbance(**d)).items()}

@@ -264,8 +264,8 @@ class PrivilegedFeed:
 
 def resolve_task(name: str, pm=None) -> str:
     """The registered task name for ``name`` (``flip`` -> ``push-and-flip``): the tasks'
-    one resolver (``sims.tasks.resolve_task_name``, reached through the built-in plug-in) over
-    the plug-in registry's tasks."""
+    one resolver (``fp_adapter_sims.tasks.resolve_task_name``, reached through the built-in plug-in)
+    over the plug-in registry's tasks."""
     from fp_adapter.plugins.builtin import resolve_task_name
     from fp_adapter.plugins.manager import registrations
 

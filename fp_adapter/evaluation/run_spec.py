@@ -21,6 +21,7 @@ spec's first seed (``deadline_s`` for the first inference).
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 import math
 import re
 from dataclasses import dataclass, field
@@ -60,11 +61,16 @@ __all__ = ["RunSpec", "Run", "build_run", "build_policy", "default_method", "REF
            "local_summary"]
 
 REPO = Path(__file__).resolve().parents[2]
+#: The reference global-policy plug-ins' folder: ``plugins/`` of the checkout, installed as the
+#: package ``fp_adapter_plugins`` (the folder itself in an editable install).
+_PLUGINS_SPEC = importlib.util.find_spec("fp_adapter_plugins")
+PLUGINS_DIR = (Path(next(iter(_PLUGINS_SPEC.submodule_search_locations))) if _PLUGINS_SPEC
+               else REPO / "plugins")
 #: Names of the reference global-policy plug-ins shipped in ``plugins/``.
-REFERENCE_POLICIES = {"scripted-privileged": REPO / "plugins" / "scripted_global.py",
-                      "vision-global": REPO / "plugins" / "vision_global.py",
-                      "vision-force-global": REPO / "plugins" / "vision_force_global.py",
-                      "foar-global": REPO / "plugins" / "foar_global.py"}
+REFERENCE_POLICIES = {"scripted-privileged": PLUGINS_DIR / "scripted_global.py",
+                      "vision-global": PLUGINS_DIR / "vision_global.py",
+                      "vision-force-global": PLUGINS_DIR / "vision_force_global.py",
+                      "foar-global": PLUGINS_DIR / "foar_global.py"}
 EXECUTORS = ("local", "ray")
 VIDEO_CAMERA = "video"
 VIDEO_SIZE = (320, 240)  # px
@@ -109,11 +115,11 @@ class RunSpec:
     ``local_latency_s``: injected inference latencies (s; None: measured). ``deadline_s``: the
     validation deadline of the first inference (s). ``image_size``: square renders (px; None:
     the policy's ``image_size``, else 128). ``max_seconds``: cap on simulated seconds per trial.
-    ``disturbance``: keyword arguments of ``sims.env.Disturbance`` (an external push on the arm),
-    or None. ``demos``: demonstrations whose force band the evaluation reports. ``video``: an
+    ``disturbance``: keyword arguments of ``fp_adapter_sims.env.Disturbance`` (an external push on the
+    arm), or None. ``demos``: demonstrations whose force band the evaluation reports. ``video``: an
     annotated mp4 per trial. ``threads``: torch intra-op threads per worker. ``router`` /
     ``contact_gate_n``: :func:`fp_adapter.runtime.router.router_config`. ``controller_limits``:
-    overrides of the task's :class:`~sims.tasks.base.ContactLimits` fields, or None.
+    overrides of the task's :class:`~fp_adapter_sims.tasks.base.ContactLimits` fields, or None.
     """
 
     task: str = "push-and-flip"
@@ -169,7 +175,7 @@ class RunSpec:
         if self.image_size is not None and not 16 <= self.image_size <= 1024:
             raise ValueError(f"--image-size must be 16..1024 px, got {self.image_size!r}")
         if self.disturbance:
-            from sims.env import Disturbance
+            from fp_adapter_sims.env import Disturbance
 
             Disturbance(**self.disturbance)  # raises naming the bad field
         if self.executor == "ray":
@@ -530,7 +536,7 @@ def build_run(spec: RunSpec, pm=None) -> Run:
         if spec.video:
             env.cameras = (*env.cameras, _video_camera())
         if spec.disturbance:
-            from sims.env import Disturbance
+            from fp_adapter_sims.env import Disturbance
 
             env.set_disturbance(Disturbance(**spec.disturbance))
     except BaseException:
@@ -543,7 +549,7 @@ def build_run(spec: RunSpec, pm=None) -> Run:
 
 
 def _video_camera():
-    from sims.env import default_cameras
+    from fp_adapter_sims.env import default_cameras
 
     cam = default_cameras(*VIDEO_SIZE)[0]
     return dataclasses.replace(cam, name=VIDEO_CAMERA)

@@ -199,7 +199,7 @@ def run_replay(mode: str = "dtw", backend: str = "pybullet", seed: int = 0,
         from fp_adapter.runtime.hybrid_controller import HybridForcePositionController
         from fp_adapter.runtime.robot_model import RobotModel
         from fp_adapter.spatial import quat_to_matrix
-        from sims.scenes import make_backend
+        from fp_adapter_sims.scenes import make_backend
 
         be = make_backend("pybullet", ft_noise=(0.0, 0.0), seed=seed)
         model = RobotModel(be.urdf, *be.tool.tcp_in_flange())

@@ -6,7 +6,7 @@ the task description and the first image. fp_adapter makes this a ``firstresult`
 (:func:`fp_adapter.plugins.hookspecs.fp_classify_power_source`); this module is its **default**
 implementation, registered last (``trylast``) so that any plug-in (a VLM client, a rule) answers
 first. It reads the prior the task declares per phase, ``meta["power_source_prior"]``
-(``{phase: "structural" | "dissipative"}``, written by ``sims.collect`` from the task's
+(``{phase: "structural" | "dissipative"}``, written by ``fp_adapter_sims.collect`` from the task's
 ``power_source_prior``; a ``"*"`` key is the default for phases it does not name), and defers
 (returns None) when the prior does not cover the phase.
 

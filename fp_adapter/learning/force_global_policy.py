@@ -11,8 +11,8 @@ into the 10 Hz samples); a bin with no sample (before the stream starts) holds t
 sample, or the first one. ``[f, m]`` in N and N*m, robot on environment, about the TCP, world
 axes (the observation's convention), normalised per channel with the training set's statistics.
 At test time the window comes from the observation's ``wrench_history`` (``{"t", "wrench"}``, the
-stream's last seconds, :data:`sims.env.WRENCH_HISTORY_S` = 2 s in simulation); in training from
-the episode's ``/state`` at the image's time.
+stream's last seconds, :data:`fp_adapter_sims.env.WRENCH_HISTORY_S` = 2 s in simulation); in training
+from the episode's ``/state`` at the image's time.
 
 **Models** (:func:`ForceMotorNet`, ``ForceInputConfig.kind``):
 
@@ -181,7 +181,7 @@ def _history_window(obs: Mapping, fcfg: ForceInputConfig) -> np.ndarray:
     hist = obs.get("wrench_history")
     if not isinstance(hist, Mapping) or "t" not in hist or "wrench" not in hist:
         raise ValueError("observation has no wrench_history {'t', 'wrench'}: this policy takes "
-                         "a window of the 1 kHz wrench stream (sims.env gives one; a robot "
+                         "a window of the 1 kHz wrench stream (fp_adapter_sims.env gives one; a robot "
                          "plug-in must add it to its observation dict)")
     t_obs = float(obs["t"])
     th = np.asarray(hist["t"], float)

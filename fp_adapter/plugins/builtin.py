@@ -19,8 +19,8 @@ _BACKENDS = {
 
 def _backend_factory(name: str):
     def make(**config: Any):
-        """Backend ``name`` with ``sims.base.BackendConfig(**config)``."""
-        from sims.scenes import make_backend
+        """Backend ``name`` with ``fp_adapter_sims.base.BackendConfig(**config)``."""
+        from fp_adapter_sims.scenes import make_backend
 
         return make_backend(name, **config)
 
@@ -36,7 +36,7 @@ def fp_register_backends(register) -> None:
 
 @hookimpl
 def fp_register_tasks(register) -> None:
-    from sims.tasks import TASKS
+    from fp_adapter_sims.tasks import TASKS
 
     for name, cls in TASKS.items():
         doc = cls.__dict__.get("__doc__") or getattr(sys.modules.get(cls.__module__), "__doc__", "")
@@ -46,8 +46,8 @@ def fp_register_tasks(register) -> None:
 
 def resolve_task_name(name: str, tasks=None) -> str:
     """The canonical name of task ``name`` among ``tasks`` (the registered names): the tasks'
-    one resolver, ``sims.tasks.resolve_task_name``."""
-    from sims.tasks import resolve_task_name as resolve
+    one resolver, ``fp_adapter_sims.tasks.resolve_task_name``."""
+    from fp_adapter_sims.tasks import resolve_task_name as resolve
 
     return resolve(name, tasks)
 
@@ -57,11 +57,11 @@ _BUILTIN_BACKENDS = tuple(_BACKENDS)
 
 def make_task_env(task: str, backend: str, image_size: int = 128,
                   cameras: tuple[str, ...] | None = None, pm=None, variant: str = "default"):
-    """A (not yet reset) ``sims.env.TaskEnv`` for the registered ``task`` (object ``variant``)
-    on the registered ``backend``, rendering ``default_cameras(image_size)`` (only those named
-    in ``cameras`` when given)."""
+    """A (not yet reset) ``fp_adapter_sims.env.TaskEnv`` for the registered ``task`` (object
+    ``variant``) on the registered ``backend``, rendering ``default_cameras(image_size)`` (only those
+    named in ``cameras`` when given)."""
     from fp_adapter.plugins.manager import make_from_registry, registrations
-    from sims.env import TaskEnv, default_cameras
+    from fp_adapter_sims.env import TaskEnv, default_cameras
 
     cams = default_cameras(image_size, image_size)
     if cameras is not None:
@@ -115,8 +115,8 @@ def make_socket_robot(**options: Any):
 @hookimpl
 def fp_register_robots(register) -> None:
     register("sim", make_sim_robot,
-             description="a task of sims.tasks on a simulation backend, driven by the 1 kHz "
+             description="a task of fp_adapter_sims.tasks on a simulation backend, driven by the 1 kHz "
                          "hybrid force-position controller")
     register("socket", make_socket_robot,
              description="a robot in another process over a loopback socket "
-                         "(fp_adapter.runtime.robot_wire; e.g. python -m sims.robot_server)")
+                         "(fp_adapter.runtime.robot_wire; e.g. python -m fp_adapter_sims.robot_server)")

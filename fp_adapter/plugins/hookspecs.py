@@ -54,8 +54,8 @@ def fp_register_global_policies(register):
 def fp_register_backends(register):
     """Register simulation backends: ``register(name, factory, description="")``.
 
-    ``factory(**config)`` returns a :class:`sims.base.Backend`; ``config`` are the fields of
-    :class:`sims.base.BackendConfig` (``tool``, ``ft_noise`` = (N, N*m) standard deviations,
+    ``factory(**config)`` returns a :class:`fp_adapter_sims.base.Backend`; ``config`` are the fields of
+    :class:`fp_adapter_sims.base.BackendConfig` (``tool``, ``ft_noise`` = (N, N*m) standard deviations,
     ``seed``, ``cameras``, ...). The backend steps physics at 1 kHz under joint torques (N*m) and
     reports readings in the project's conventions (s, m, ``[w, x, y, z]`` quaternions, wrench of
     the robot on the environment about the TCP in world axes). The built-ins register ``pybullet``
@@ -67,10 +67,10 @@ def fp_register_backends(register):
 def fp_register_tasks(register):
     """Register tasks: ``register(name, task_class, description="")``.
 
-    ``task_class`` is a subclass of :class:`sims.tasks.base.Task` constructible without
+    ``task_class`` is a subclass of :class:`fp_adapter_sims.tasks.base.Task` constructible without
     arguments (``reset(seed)``-style layouts, stage flags with accumulated half credit, privileged
     state for metrics; lengths in m, forces in N, times in s). The built-ins register every entry of
-    ``sims.tasks.TASKS``. All implementations are called; returns ``None``.
+    ``fp_adapter_sims.tasks.TASKS``. All implementations are called; returns ``None``.
     """
 
 

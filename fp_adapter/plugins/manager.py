@@ -362,11 +362,11 @@ def _check_name(name: Any, source: str, hook: str) -> str:
 
 def _check_factory(kind: str, factory: Any, name: str, source: str, hook: str) -> None:
     if kind == "tasks":
-        from sims.tasks.base import Task
+        from fp_adapter_sims.tasks.base import Task
 
         if not (isinstance(factory, type) and issubclass(factory, Task)):
             raise PluginError(source, hook, f"register({name!r}, ...): expected a subclass of "
-                                            f"sims.tasks.base.Task, got {factory!r}")
+                                            f"fp_adapter_sims.tasks.base.Task, got {factory!r}")
         return
     if not callable(factory):
         raise PluginError(source, hook, f"register({name!r}, ...): factory is not callable "

@@ -1,7 +1,7 @@
 """The controller limits a task's contact phase commands (:class:`ContactLimits`).
 
-A task (``sims.tasks``, or a plug-in's) names the Cartesian impedance, the max contact wrench and
-the force-axis speed cap its contact phase needs; the deployment (``fp_adapter.evaluation.rollout``)
+A task (``fp_adapter_sims.tasks``, or a plug-in's) names the Cartesian impedance, the max contact wrench
+and the force-axis speed cap its contact phase needs; the deployment (``fp_adapter.evaluation.rollout``)
 commands them and checks them against the robot's
 :class:`~fp_adapter.runtime.controller_types.ControllerLimits`. The type lives here, beside the
 controller, so that the control loop never imports a simulator to read a task's limits.

@@ -5,7 +5,7 @@ loop reads the measured TCP state, sends one atomic
 :class:`~fp_adapter.runtime.controller_types.MotionForceCommand` (the Flexiv RDK non-real-time
 Cartesian motion-force mode: pose, reference wrench, force frame, force axes, impedance, max contact
 wrench, speed cap together), and waits for the next control period. :class:`SimRobot` implements it on a
-simulated task environment (``sims.env.TaskEnv``, duck-typed: this module never imports a
+simulated task environment (``fp_adapter_sims.env.TaskEnv``, duck-typed: this module never imports a
 simulator), where the command goes to the project's hybrid controller and ``wait()`` advances the
 simulation by one 1 kHz tick.
 
@@ -149,7 +149,7 @@ def latched_fault(robot: Any) -> Any:
 
 
 class SimRobot:
-    """:class:`RobotInterface` over a simulated task environment (``sims.env.TaskEnv``), with
+    """:class:`RobotInterface` over a simulated task environment (``fp_adapter_sims.env.TaskEnv``), with
     itself as its :class:`TrialEvaluator` (:attr:`evaluator`).
 
     The environment is used through its public interface: ``reset(seed=)``, ``tick()``,

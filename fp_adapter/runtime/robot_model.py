@@ -1,9 +1,10 @@
 """Rigid-body model of the arm (pinocchio) with the quantities the 1 kHz controller needs.
 
-The model is built from the *same* URDF the simulator loads (``sims.robot.build_robot_urdf``), with
-an extra operational frame ``tcp`` at ``ToolSpec.tcp_xyz/rpy`` from the flange. Jacobians are
-``LOCAL_WORLD_ALIGNED``: they map joint velocities (rad/s) to the TCP twist ``[v, w]`` (m/s, rad/s)
-in world axes, ``v`` being the velocity of the TCP point.
+The model is built from the *same* URDF the simulator loads
+(``fp_adapter_sims.robot.build_robot_urdf``), with an extra operational frame ``tcp`` at
+``ToolSpec.tcp_xyz/rpy`` from the flange. Jacobians are ``LOCAL_WORLD_ALIGNED``: they map joint
+velocities (rad/s) to the TCP twist ``[v, w]`` (m/s, rad/s) in world axes, ``v`` being the velocity of
+the TCP point.
 """
 
 from __future__ import annotations

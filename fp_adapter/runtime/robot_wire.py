@@ -1,8 +1,8 @@
 """The loopback robot protocol: length-prefixed binary messages of named numpy arrays, no pickle.
 
 This is the wire format between :class:`fp_adapter.runtime.socket_robot.SocketRobot` (the client, in
-the control loop's process) and ``sims.robot_server`` (a simulator in another process), the shape
-a Flexiv RDK or libfranka bridge takes. One message on a TCP stream is::
+the control loop's process) and ``fp_adapter_sims.robot_server`` (a simulator in another process), the
+shape a Flexiv RDK or libfranka bridge takes. One message on a TCP stream is::
 
     u32 header_len  (big-endian)
     u32 payload_len (big-endian)

@@ -10,8 +10,8 @@ the server (stepped mode: the server runs one tick on request; realtime mode: th
 over a second connection, so that an inference thread asking for one never holds up the 1 kHz
 channel. It has no evaluator: a trial on it is not scored.
 
-``sims.robot_server`` is such a server (a simulated task); :func:`spawn_sim_server` starts it in a
-child process. The robot is registered as ``socket`` (hook ``fp_register_robots``, in
+``fp_adapter_sims.robot_server`` is such a server (a simulated task); :func:`spawn_sim_server` starts it
+in a child process. The robot is registered as ``socket`` (hook ``fp_register_robots``, in
 ``fp_adapter.plugins.builtin``); its options are ``host``, ``port``, ``seed`` (the layout seed of
 the server's episode; None: keep the server's current one) and ``timeout_s``.
 
@@ -155,7 +155,8 @@ class SocketRobot:
 
 @dataclass
 class ServerProcess:
-    """A running ``sims.robot_server`` child: its ``port`` and process; :meth:`stop` ends it."""
+    """A running ``fp_adapter_sims.robot_server`` child: its ``port`` and process; :meth:`stop` ends
+    it."""
 
     port: int
     proc: subprocess.Popen
@@ -179,12 +180,13 @@ class ServerProcess:
 def spawn_sim_server(task: str = "push-and-flip", mode: str = "stepped", image_size: int = 32,
                      cameras: tuple[str, ...] = ("global",), backend: str = "pybullet",
                      render: bool = True, startup_timeout_s: float = 60.0) -> ServerProcess:
-    """Start ``python -m sims.robot_server`` (this interpreter, this checkout on
-    ``PYTHONPATH``) on a free loopback port; returns once it listens."""
+    """Start ``python -m fp_adapter_sims.robot_server`` (this interpreter, whose install provides
+    ``fp_adapter_sims``; this checkout first on ``PYTHONPATH``) on a free loopback port; returns
+    once it listens."""
     root = Path(__file__).resolve().parents[2]
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(
         [str(root), *filter(None, [os.environ.get("PYTHONPATH")])])}
-    cmd = [sys.executable, "-m", "sims.robot_server", "--task", task, "--mode", mode,
+    cmd = [sys.executable, "-m", "fp_adapter_sims.robot_server", "--task", task, "--mode", mode,
            "--image-size", str(image_size), "--cameras", ",".join(cameras), "--backend", backend,
            "--port", "0", *([] if render else ["--no-render"])]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
@@ -193,7 +195,7 @@ def spawn_sim_server(task: str = "push-and-flip", mode: str = "stepped", image_s
     if not line.startswith("LISTENING "):
         proc.kill()
         err = proc.stderr.read() if proc.stderr else ""
-        raise RuntimeError(f"sims.robot_server did not start: {line!r} {err[-2000:]}")
+        raise RuntimeError(f"fp_adapter_sims.robot_server did not start: {line!r} {err[-2000:]}")
     return ServerProcess(int(line.split()[1]), proc)
 
 

@@ -1,9 +1,9 @@
 """Scripted experts standing in for force-feedback teleoperation, one module per task."""
 
-from sims.experts.base import Expert, MinJerk
-from sims.experts.plug import PlugExpert
-from sims.experts.push_and_flip import PushAndFlipExpert
-from sims.experts.scrape import ScrapeExpert
+from fp_adapter_sims.experts.base import Expert, MinJerk
+from fp_adapter_sims.experts.plug import PlugExpert
+from fp_adapter_sims.experts.push_and_flip import PushAndFlipExpert
+from fp_adapter_sims.experts.scrape import ScrapeExpert
 
 EXPERTS: dict[str, type[Expert]] = {"push-and-flip": PushAndFlipExpert, "plug": PlugExpert,
                                     "scrape-easy": ScrapeExpert, "scrape-hard": ScrapeExpert}

@@ -1,4 +1,4 @@
-"""Scripted expert for the charger plug (see ``sims.tasks.plug``).
+"""Scripted expert for the charger plug (see ``fp_adapter_sims.tasks.plug``).
 
 Free motion brings the plug in front of the hole, lined up with it; from just before contact it
 switches to the paper's insertion structure (Table I): in a frame whose x is the insertion axis,
@@ -13,7 +13,7 @@ import numpy as np
 
 from fp_adapter.runtime.controller_types import MotionForceCommand
 from fp_adapter.spatial import axis_angle_to_matrix, matrix_to_quat, pose7_split
-from sims.experts.base import Expert, motion
+from fp_adapter_sims.experts.base import Expert, motion
 
 __all__ = ["PlugExpert"]
 

@@ -1,4 +1,4 @@
-"""Scripted expert for push-and-flip (see ``sims.tasks.push_and_flip`` for the mechanics)."""
+"""Scripted expert for push-and-flip (see ``fp_adapter_sims.tasks.push_and_flip`` for the mechanics)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import numpy as np
 
 from fp_adapter.runtime.controller_types import MotionForceCommand
 from fp_adapter.spatial import axis_angle_to_matrix, pose7_split
-from sims.experts.base import Expert, force_z, frame_z, motion
+from fp_adapter_sims.experts.base import Expert, force_z, frame_z, motion
 
 __all__ = ["PushAndFlipExpert"]
 

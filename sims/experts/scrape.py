@@ -1,4 +1,5 @@
-"""Scripted expert for scrape-easy / scrape-hard (see ``sims.tasks.scrape`` for the mechanics).
+"""Scripted expert for scrape-easy / scrape-hard (see ``fp_adapter_sims.tasks.scrape`` for the
+mechanics).
 
 The operator holds the scraper edge-first, tilted ``alpha`` (15-28 deg) about the blade's width
 axis so the handle trails, and works in the face's frame (``n``: outward normal, ``s``: scraping
@@ -33,7 +34,7 @@ from fp_adapter.spatial import (
     pose7_split,
     rotation_slerp,
 )
-from sims.experts.base import Expert, force_z, frame_z, motion
+from fp_adapter_sims.experts.base import Expert, force_z, frame_z, motion
 
 __all__ = ["ScrapeExpert", "blade_rotation"]
 

@@ -8,10 +8,10 @@ with
 
 from collections.abc import Collection
 
-from sims.tasks.base import GTFrame, StageTracker, Task
-from sims.tasks.plug import Plug
-from sims.tasks.push_and_flip import PushAndFlip
-from sims.tasks.scrape import ScrapeEasy, ScrapeHard
+from fp_adapter_sims.tasks.base import GTFrame, StageTracker, Task
+from fp_adapter_sims.tasks.plug import Plug
+from fp_adapter_sims.tasks.push_and_flip import PushAndFlip
+from fp_adapter_sims.tasks.scrape import ScrapeEasy, ScrapeHard
 
 TASKS: dict[str, type[Task]] = {"push-and-flip": PushAndFlip, "plug": Plug,
                                 "scrape-easy": ScrapeEasy, "scrape-hard": ScrapeHard}

@@ -1,8 +1,8 @@
 """What every task of the paper provides: layout sampling, scene building, stages, GT frames.
 
-A task is backend-neutral: it builds its scene from :class:`sims.base.ObjectSpec` objects and
-reads privileged state through the :class:`sims.base.Backend` interface only, so the same task runs
-on PyBullet and SAPIEN. Stage flags are computed from privileged state; the ground-truth
+A task is backend-neutral: it builds its scene from :class:`fp_adapter_sims.base.ObjectSpec` objects and
+reads privileged state through the :class:`fp_adapter_sims.base.Backend` interface only, so the same
+task runs on PyBullet and SAPIEN. Stage flags are computed from privileged state; the ground-truth
 interaction frame (origin at the TCP, z along the dominant wrench intent, x along the motion intent,
 as the paper defines it) is given wherever the geometry makes it known.
 
@@ -26,8 +26,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from fp_adapter.runtime.contact_limits import ContactLimits
-from sims.base import Backend
-from sims.robot import ToolSpec
+from fp_adapter_sims.base import Backend
+from fp_adapter_sims.robot import ToolSpec
 
 __all__ = ["Task", "GTFrame", "StageTracker", "ContactLimits", "TABLE_TOP", "table_spec"]
 
@@ -84,7 +84,7 @@ class StageTracker:
 def table_spec(size=(0.7, 0.6), center_xy=(0.6, 0.0), rgba=(0.45, 0.35, 0.25, 1.0)):
     """The static table slab (top face at z = 0), friction 1 so an object's own coefficient is the
     pair's coefficient on both engines (PyBullet multiplies; see ``ObjectSpec``)."""
-    from sims.base import ObjectSpec
+    from fp_adapter_sims.base import ObjectSpec
 
     return ObjectSpec("table", "box", (size[0] / 2, size[1] / 2, 0.02),
                       pose=(center_xy[0], center_xy[1], TABLE_TOP - 0.02, 1, 0, 0, 0),

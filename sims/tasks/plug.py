@@ -29,9 +29,9 @@ import math
 import numpy as np
 
 from fp_adapter.spatial import axis_angle_to_matrix, matrix_to_quat
-from sims.base import Backend, ObjectSpec
-from sims.robot import PLUG
-from sims.tasks.base import TABLE_TOP, ContactLimits, GTFrame, Task, table_spec
+from fp_adapter_sims.base import Backend, ObjectSpec
+from fp_adapter_sims.robot import PLUG
+from fp_adapter_sims.tasks.base import TABLE_TOP, ContactLimits, GTFrame, Task, table_spec
 
 __all__ = ["Plug"]
 

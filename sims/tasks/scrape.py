@@ -8,8 +8,8 @@ Scene (all lengths in metres, world frame, z up, table top at z = 0)
 --------------------------------------------------------------------
 * ``surface``: a static box whose top face is the scraped surface, compliant contact
   (``contact_stiffness`` 2e4-4e4 N/m, near-critical damping for ~5 kg of arm; on SAPIEN a
-  spring-mounted body along the face normal, see ``sims.sapien_backend``) and Coulomb friction
-  0.25-0.45 against the steel blade. Its top-face centre is at x 0.50-0.60, y -0.05..0.05,
+  spring-mounted body along the face normal, see ``fp_adapter_sims.sapien_backend``) and Coulomb
+  friction 0.25-0.45 against the steel blade. Its top-face centre is at x 0.50-0.60, y -0.05..0.05,
   z 0.07-0.10; the face is tilted 0-15 deg about a random horizontal axis, so the interaction frame
   differs in every episode. The box is 8 cm thick and its lower part sinks into the table (static
   objects do not collide with each other on either engine), so it reads as a wedge-shaped fixture.
@@ -33,8 +33,8 @@ the paper's 35-50 N band is used unscaled.
 
 Glue model (privileged task logic, :meth:`Scrape.on_tick` at 1 kHz; :class:`GlueModel`)
 ----------------------------------------------------------------------------------------
-Coordinates of the TCP (the centre of the blade's edge, ``sims.robot.SCRAPER``) relative to the
-sticker's start edge: ``u`` along ``s``, ``e`` across it. The blade covers ``e +- h`` with ``h`` the
+Coordinates of the TCP (the centre of the blade's edge, ``fp_adapter_sims.robot.SCRAPER``) relative to
+the sticker's start edge: ``u`` along ``s``, ``e`` across it. The blade covers ``e +- h`` with ``h`` the
 projection of its 3 cm half-width on the across axis; ``coverage`` = covered fraction of the
 width of the cell under the edge. The normal force ``f_n`` is the contact force the tool applies,
 projected on the inward normal (:meth:`Backend.contact_wrench`: exact on PyBullet; on SAPIEN that
@@ -48,7 +48,7 @@ progress. ``glue_threshold_n``: hard 33-37 N; easy 2-3 N ("contact is enough").
 The contact line is the blade's lower edge, <= 4 mm behind the TCP along ``s`` for tilts of the
 blade up to 30 deg; the model uses the TCP, as an operator judges "the edge is over the sticker".
 
-Stages (accumulated, :class:`~sims.tasks.base.StageTracker`)
+Stages (accumulated, :class:`~fp_adapter_sims.tasks.base.StageTracker`)
 -------------------------------------------------------------
 * ``contact``: ``f_n >= CONTACT_FORCE_N`` (1 N) with the TCP over the sticker's footprint grown by
   ``CONTACT_MARGIN`` (5 mm) and the blade overlapping the sticker's width.
@@ -76,9 +76,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from fp_adapter.spatial import axis_angle_to_matrix, matrix_to_quat
-from sims.base import Backend, ObjectSpec
-from sims.robot import SCRAPER
-from sims.tasks.base import ContactLimits, GTFrame, Task, table_spec
+from fp_adapter_sims.base import Backend, ObjectSpec
+from fp_adapter_sims.robot import SCRAPER
+from fp_adapter_sims.tasks.base import ContactLimits, GTFrame, Task, table_spec
 
 __all__ = ["Scrape", "ScrapeEasy", "ScrapeHard", "GlueModel", "SurfaceFrame", "surface_frame",
            "blade_coverage", "cell_widths", "BLADE_HALF_WIDTH"]
