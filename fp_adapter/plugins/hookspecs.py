@@ -1,6 +1,7 @@
 """Hook specifications of fp_adapter (pluggy), in the style of pytest's ``hookspec.py``.
 
-Plug-ins implement these with ``@fp_adapter.plugins.hookspecs.hookimpl`` (or ``fp_adapter.hookimpl``).
+Plug-ins implement these with ``@fp_adapter.plugins.hookspecs.hookimpl`` (or
+``@fp_adapter.hookspecs.hookimpl``, the same marker under the path plug-ins have always imported).
 Hooks marked ``firstresult`` stop at the first implementation that returns something other than
 ``None``; the others call every implementation. The ``fp_register_*`` hooks follow ``llm``'s
 ``register_*`` hooks: each implementation calls the ``register`` function it is handed once per
