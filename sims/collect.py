@@ -25,9 +25,10 @@ TAIL_S = 0.6  # s recorded after success: the expert lets go and retreats, as an
 
 def collect_episode(task_name: str, backend: str, seed: int, path: str | Path,
                     image_size: int = 128, operator_seed: int | None = None,
-                    renumber: bool = False) -> dict:
-    """Run the expert once and write the episode to ``path`` (``renumber``: to the next free
-    index should another writer take ``path`` meanwhile); returns a summary dict."""
+                    renumber: bool = False, expert_options: dict | None = None) -> dict:
+    """Run the expert (built with ``expert_options``) once and write the episode to ``path``
+    (``renumber``: to the next free index should another writer take ``path`` meanwhile);
+    returns a summary dict."""
     from fp_adapter import __version__
     from fp_adapter.data.writer import EpisodeWriter
     from fp_adapter_sims.env import TaskEnv, default_cameras
@@ -38,13 +39,14 @@ def collect_episode(task_name: str, backend: str, seed: int, path: str | Path,
     task_name = resolve_task_name(task_name)
     task = make_task(task_name)
     env = TaskEnv(task, backend, cameras=default_cameras(image_size, image_size))
-    expert = make_expert(task_name)
+    expert = make_expert(task_name, expert_options)
     meta = {"task": task_name, "backend": backend, "seed": int(seed), "tool": task.tool.name,
             "control_hz": env.control_hz, "image_hz": env.image_hz,
             "ft_noise": list(env.ft_noise), "force_band_n": list(task.force_band_n),
             "power_source_prior": dict(task.power_source_prior),
             "stage_names": list(task.stages), "half_credit": list(task.half_credit),
-            "expert": type(expert).__name__, "fp_adapter_version": __version__}
+            "expert": type(expert).__name__, "expert_options": dict(expert_options or {}),
+            "fp_adapter_version": __version__}
     params = task.draw(np.random.default_rng(seed))  # what env.reset(seed) would draw
     writer = EpisodeWriter(path, {**meta, "parameters": params}, renumber=renumber)
     try:
@@ -75,7 +77,7 @@ def collect_episode(task_name: str, backend: str, seed: int, path: str | Path,
 
 
 def collect_claimed(task_name: str, backend: str, out: str | Path, seed_base: int,
-                    image_size: int = 128) -> dict:
+                    image_size: int = 128, expert_options: dict | None = None) -> dict:
     """Claim the next free index of ``out`` with its seed ``seed_base + index``, record that
     episode, release the claim; the episode's summary (with ``index``). A seed outside the
     demonstration range (:data:`fp_adapter.data.seeds.DEMO_SEEDS`) is refused: held-out layouts are
@@ -91,7 +93,7 @@ def collect_claimed(task_name: str, backend: str, out: str | Path, seed_base: in
                              f"demonstrations use seeds below {DEMO_SEEDS.stop} "
                              "(fp_adapter.data.seeds)")
         res = collect_episode(task_name, backend, claim.seed, claim.path, image_size,
-                              renumber=True)
+                              renumber=True, expert_options=expert_options)
     return {**res, "index": episode_index(res["path"])}
 
 
@@ -100,9 +102,11 @@ def _job(args: tuple) -> dict:
 
 
 def collect(task_name: str, backend: str, episodes: int, out: str | Path, seed: int = 0,
-            workers: int = 1, image_size: int = 128, progress: bool = True) -> list[dict]:
-    """Collect ``episodes`` episodes into directory ``out`` (created); returns their summaries
-    (``path``, ``index``, ``seed``, ``success``, ...), one per episode.
+            workers: int = 1, image_size: int = 128, progress: bool = True,
+            expert_options: dict | None = None) -> list[dict]:
+    """Collect ``episodes`` episodes into directory ``out`` (created) with the task's expert
+    built with ``expert_options`` (:func:`~fp_adapter_sims.experts.make_expert`); returns their
+    summaries (``path``, ``index``, ``seed``, ``success``, ...), one per episode.
 
     Existing episode files are never overwritten and no seed is recorded twice for a task
     (module docstring); the episode at index ``i`` has layout seed ``seed + i``. ``task_name``
@@ -111,6 +115,7 @@ def collect(task_name: str, backend: str, episodes: int, out: str | Path, seed: 
     from tqdm import tqdm
 
     from fp_adapter.data.recording_safety import clean_stale
+    from fp_adapter_sims.experts import make_expert
     from fp_adapter_sims.tasks import resolve_task_name
 
     task_name = resolve_task_name(task_name)
@@ -120,8 +125,9 @@ def collect(task_name: str, backend: str, episodes: int, out: str | Path, seed: 
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    make_expert(task_name, expert_options)  # a bad option fails here, before any episode
     clean_stale(out)
-    jobs = [(task_name, backend, out, seed, image_size)] * episodes
+    jobs = [(task_name, backend, out, seed, image_size, expert_options)] * episodes
     results: list[dict] = []
     bar = tqdm(total=episodes, desc=f"collect {task_name}/{backend}", unit="ep",
                disable=not progress)

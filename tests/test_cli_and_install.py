@@ -334,3 +334,14 @@ def test_writable_outputs_are_created_and_left_clean(tmp_path):
     with pytest.raises(OutputNotWritable, match=r"--save-plugin .*c: exists and is not an empty"):
         ensure_new_dir(tmp_path / "c", "--save-plugin")
     assert ensure_new_dir(tmp_path / "a" / "b", "--save-plugin") == tmp_path / "a" / "b"
+
+
+def test_collect_expert_options_are_checked_before_any_episode(tmp_path, capsys):
+    out = tmp_path / "demos"
+    base = ["collect", "--task", "plug", "--episodes", "1", "--out", str(out)]
+    assert main(base + ["--expert-option", "recovery_fraction"]) == 2
+    assert "--expert-option 'recovery_fraction': expected KEY=VALUE" in capsys.readouterr().err
+    assert main(base + ["--expert-option", "recovery=1", "--json"]) == 2
+    err = json.loads(capsys.readouterr().out)["error"]
+    assert "the plug expert (PlugExpert) has no option 'recovery'" in err
+    assert not out.exists() or not any(out.iterdir()), "nothing is recorded"

@@ -195,6 +195,41 @@ def test_plug_expert_episode(backend):
     assert np.linalg.norm(forces, axis=1).max() > 60.0, "the latch needs a large axial push"
 
 
+def test_plug_expert_recovers_from_a_touch_beside_the_hole():
+    """recovery_fraction = 1: the first touch lands 1-8 mm beside the hole (the vision-only
+    policy's errors), the expert lifts off, re-aims and still plugs in; the default (0) leaves
+    the operator's draws, and so the aligned demonstrations, as they were."""
+    env = TaskEnv(make_task("plug"), "pybullet")
+    touches = []
+
+    def on_step(obs):
+        s = env.task.tip_in_socket(env.be)
+        if not touches and np.linalg.norm(obs["wrench"][:3]) > 3.0:
+            touches.append(math.hypot(s[0], s[1]))
+
+    _, info = run_expert_episode(env, 4, on_step=on_step, options={"recovery_fraction": "1"})
+    env.close()
+    assert info["success"], info["stages"]
+    assert 1e-3 <= touches[0] <= 8.6e-3, "the first touch is beside the hole"
+    rng = lambda: np.random.default_rng(7)  # noqa: E731
+    env = TaskEnv(make_task("plug"), "pybullet")
+    env.reset(seed=4)
+    plain, off = make_expert("plug"), make_expert("plug", {"recovery_fraction": 0.0})
+    plain.reset(env, rng())
+    off.reset(env, rng())
+    env.close()
+    assert not off.miss.any() and np.array_equal(plain.offset, off.offset)
+    assert plain.v_insert == off.v_insert and plain.stiffness == off.stiffness
+    with pytest.raises(ValueError, match="has no option 'recovery'; its options: recovery_fraction"):
+        make_expert("plug", {"recovery": "1"})
+    with pytest.raises(ValueError, match=r"recovery_fraction='a lot' is not a float"):
+        make_expert("plug", {"recovery_fraction": "a lot"})
+    with pytest.raises(ValueError, match=r"recovery_fraction must be in \[0, 1\], got 2.0"):
+        make_expert("plug", {"recovery_fraction": "2"})
+    with pytest.raises(ValueError, match="push-and-flip expert .* has no option"):
+        make_expert("push-and-flip", {"recovery_fraction": "1"})
+
+
 def test_plug_gt_x_is_the_insertion_axis_and_the_push():
     angles, kinds = _gt_vs_force("plug", 2, axis=0, min_force=20.0)
     assert set(kinds) == {"insertion_axis"} and len(angles) > 10

@@ -32,9 +32,13 @@ from fp_adapter.methods import FRAME_METHODS
               help="Parallel processes.")
 @click.option("--image-size", type=click.IntRange(16, 1024), default=128, show_default=True,
               help="Square camera resolution in px.")
+@click.option("--expert-option", "expert_options", multiple=True, metavar="KEY=VALUE",
+              help="Option of the task's scripted expert (repeatable; recorded in each "
+                   "episode's meta), e.g. plug's recovery_fraction=0.6: that share of the "
+                   "episodes touches beside the hole and recovers.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON summary object.")
 def collect(task: str, backend: str, episodes: int, out: str, seed: int, workers: int,
-            image_size: int, as_json: bool) -> None:
+            image_size: int, expert_options: tuple[str, ...], as_json: bool) -> None:
     """Record demonstrations of TASK with its scripted expert (force-feedback stand-in).
 
     Each episode is one HDF5 file (1 kHz state, 15 Hz global and wrist images with per-frame
@@ -48,6 +52,7 @@ def collect(task: str, backend: str, episodes: int, out: str, seed: int, workers
     from pathlib import Path
 
     from fp_adapter.data.recording_safety import clean_stale
+    from fp_adapter.evaluation.run_spec import parse_options
     from fp_adapter_sims.collect import collect as run_collect
     from fp_adapter_sims.tasks import resolve_task_name
 
@@ -55,7 +60,8 @@ def collect(task: str, backend: str, episodes: int, out: str, seed: int, workers
     _check_output_dir(out)
     removed = clean_stale(out) if Path(out).is_dir() else []
     res = run_collect(task, backend, episodes, out, seed=seed, workers=workers,
-                      image_size=image_size, progress=not as_json)
+                      image_size=image_size, progress=not as_json,
+                      expert_options=parse_options(expert_options, "--expert-option"))
     summary = {"task": task, "backend": backend, "episodes": len(res), "out": out,
                "files": [Path(r["path"]).name for r in res], "seeds": [r["seed"] for r in res],
                "success_rate": sum(r["success"] for r in res) / len(res),

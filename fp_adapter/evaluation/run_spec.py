@@ -252,13 +252,14 @@ def load_local(path: str, threads: int | None = LOCAL_THREADS):
     return LocalForcePolicy(net, camera=camera, threads=threads), cfg
 
 
-def parse_options(pairs: tuple[str, ...] | list[str]) -> dict[str, str]:
-    """``["k=v", ...]`` -> ``{"k": "v"}``; a pair without ``=`` is a ``ValueError``."""
+def parse_options(pairs: tuple[str, ...] | list[str], flag: str = "--option") -> dict[str, str]:
+    """``["k=v", ...]`` -> ``{"k": "v"}``; a pair without ``=`` is a ``ValueError`` naming the
+    command-line ``flag`` it came from."""
     out: dict[str, str] = {}
     for item in pairs:
         key, sep, value = item.partition("=")
         if not sep or not key.strip():
-            raise ValueError(f"--option {item!r}: expected KEY=VALUE")
+            raise ValueError(f"{flag} {item!r}: expected KEY=VALUE")
         out[key.strip()] = value
     return out
 

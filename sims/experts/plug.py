@@ -13,7 +13,7 @@ import numpy as np
 
 from fp_adapter.runtime.controller_types import MotionForceCommand
 from fp_adapter.spatial import axis_angle_to_matrix, matrix_to_quat, pose7_split
-from fp_adapter_sims.experts.base import Expert, motion
+from fp_adapter_sims.experts.base import Expert, force_z, frame_z, motion
 
 __all__ = ["PlugExpert"]
 
@@ -21,7 +21,20 @@ INSERTION_AXES = (False, True, True, False, True, True)
 
 
 class PlugExpert(Expert):
-    """Line up, touch, comply and push through the latch."""
+    """Line up, touch, comply and push through the latch.
+
+    Option ``recovery_fraction`` (0-1, default 0): the share of episodes whose first touch lands
+    1-8 mm beside the hole (the errors of the learned vision-only approach), pushed on at 8-15 N
+    until it is felt; the expert then lifts off onto the hole's axis and inserts as usual.
+    Demonstrations of a recovery that the aligned expert never shows."""
+
+    OPTIONS = {"recovery_fraction": float}
+
+    def __init__(self, recovery_fraction: float = 0.0) -> None:
+        if not 0.0 <= recovery_fraction <= 1.0:
+            raise ValueError(f"plug expert: recovery_fraction must be in [0, 1], got "
+                             f"{recovery_fraction}")
+        self.recovery_fraction = float(recovery_fraction)
 
     def reset(self, env, rng) -> None:
         super().reset(env, rng)
@@ -38,9 +51,18 @@ class PlugExpert(Expert):
             @ self.R_plug
         self.v_insert = float(rng.uniform(0.008, 0.014))  # m/s of the advancing target
         self.stiffness = float(rng.uniform(5000.0, 7000.0))  # N/m along the axis
+        # The recovery's draws come last and only when enabled, so that recovery_fraction = 0
+        # keeps every other draw (and the demonstrations) of the expert without the option.
+        self.miss = np.zeros(2)
+        self.f_touch = 0.0
+        if self.recovery_fraction > 0.0 and rng.uniform() < self.recovery_fraction:
+            ang = rng.uniform(0.0, 2.0 * np.pi)
+            self.miss = rng.uniform(0.001, 0.008) * np.array([np.cos(ang), np.sin(ang)])
+            self.f_touch = float(rng.uniform(8.0, 15.0))  # N along the axis at the touch
 
-    def _entrance(self, standoff: float) -> np.ndarray:
-        lateral = self.R[:, 0] * self.offset[0] + self.R[:, 1] * self.offset[1]
+    def _entrance(self, standoff: float, miss: np.ndarray | None = None) -> np.ndarray:
+        off = self.offset if miss is None else self.offset + miss
+        lateral = self.R[:, 0] * off[0] + self.R[:, 1] * off[1]
         return self.o + lateral - standoff * self.a
 
     def act(self, obs: dict, info: dict) -> MotionForceCommand:
@@ -50,18 +72,33 @@ class PlugExpert(Expert):
             self.p_from = tcp.copy()
             self.goto("above", t)
         if self.state == "above":
-            p, v, done = self.move(t, self.p_from, self._entrance(0.03), 0.12)
+            p, v, done = self.move(t, self.p_from, self._entrance(0.03, self.miss), 0.12)
             if done:
                 self.p_from = p
                 self.goto("near", t)
             return motion(p, self.R_noisy, v)
         if self.state == "near":
-            p, v, done = self.move(t, self.p_from, self._entrance(0.002), 0.03)
+            p, v, done = self.move(t, self.p_from, self._entrance(0.002, self.miss), 0.03)
             if done:
                 self.s_target = -0.002  # target depth along the axis, m
-                self.goto("insert", t)
+                self.goto("touch" if self.miss.any() else "insert", t)
             return motion(p, self.R_noisy, v)
         depth = info["privileged"]["depth"]
+        if self.state == "touch":  # push onto the face beside the hole until it is felt
+            f = float(np.linalg.norm(obs["wrench"][:3]))
+            if f > 0.6 * self.f_touch or t - self.t_state > 1.5:
+                self.p_from = tcp.copy()
+                self.goto("reaim", t)
+            else:
+                return force_z(self._entrance(0.0, self.miss), self.R_noisy,
+                               frame_z(self.a, self.R[:, 0]), self.f_touch, speed=0.02,
+                               stiffness=self._stiff(),
+                               max_contact_wrench=[110.0, 110.0, 110.0, 10.0, 10.0, 10.0])
+        if self.state == "reaim":  # off the face and onto the hole's axis, then in as usual
+            p, v, done = self.move(t, self.p_from, self._entrance(0.002), 0.03)
+            if done:
+                self.goto("insert", t)
+            return motion(p, self.R_noisy, v)
         if self.state == "insert":
             if depth >= 0.0285 or info["stages"]["plug_in"] >= 1.0:
                 self.s_hold = depth
@@ -73,13 +110,15 @@ class PlugExpert(Expert):
                 return self._insertion(self._entrance(-self.s_target), self.v_insert)
         return self._insertion(self._entrance(-self.s_hold), 0.0)  # seated: stop pushing
 
+    def _stiff(self) -> np.ndarray:
+        """Cartesian stiffness in TCP axes (N/m, N*m/rad); the insertion axis is the tool's z."""
+        return np.array([3000.0, 3000.0, self.stiffness, 200.0, 200.0, 200.0])
+
     def _insertion(self, p: np.ndarray, v: float) -> MotionForceCommand:
         frame = np.column_stack([self.a, np.cross(self.R[:, 0], self.a), self.R[:, 0]])
-        # Stiffness is given in TCP axes; the insertion axis is the tool's z.
-        stiff = np.array([3000.0, 3000.0, self.stiffness, 200.0, 200.0, 200.0])
         return MotionForceCommand(
             pose=np.concatenate([p, matrix_to_quat(self.R_noisy)]),
             twist=np.concatenate([v * self.a, np.zeros(3)]),
             wrench=np.zeros(6), force_frame=matrix_to_quat(frame), force_axes=INSERTION_AXES,
-            stiffness=stiff, max_contact_wrench=[110.0, 40.0, 40.0, 10.0, 10.0, 10.0],
+            stiffness=self._stiff(), max_contact_wrench=[110.0, 40.0, 40.0, 10.0, 10.0, 10.0],
             max_force_axis_speed=(0.02, 0.3))
