@@ -169,7 +169,7 @@ def test_collect_resolves_the_alias_and_fills_a_gap_with_the_index_seed(tmp_path
 
     calls = []
 
-    def fake_episode(task, backend, seed, path, image_size, renumber=False):
+    def fake_episode(task, backend, seed, path, image_size, renumber=False, expert_options=None):
         calls.append((task, seed, Path(path).name, renumber))
         out = write_synthetic(Path(path), seed, renumber=renumber)
         return {"path": str(out), "seed": seed, "success": True}
