@@ -331,3 +331,36 @@ def test_vision_dataset_learns_commanded_or_measured_targets(tmp_path):
     d = cmd["deltas"][:3, :, :3] - meas["deltas"][:3, :, :3]
     np.testing.assert_allclose(d, np.broadcast_to(LEAD, d.shape), atol=1e-6)
     np.testing.assert_allclose(meas["deltas"][0, :, 0], 0.002 * np.arange(1, 4), atol=1e-6)
+
+
+def test_hybrid_targets_take_the_measured_position_on_force_axes_only():
+    """A known answer on a tilted force frame: the target moves to the measured position along
+    the frame's force-controlled z only; no force axis gives the commanded pose, all three the
+    measured position; orientation stays commanded."""
+    from fp_adapter.data.command_stream import CommandStream
+    from fp_adapter.learning.local_dataset import hybrid_targets
+    from fp_adapter.spatial import axis_angle_to_matrix, matrix_to_quat
+
+    R = axis_angle_to_matrix([1.0, 0.0, 0.0], np.radians(30.0))  # z' = (0, -0.5, 0.866)
+    q_cmd = matrix_to_quat(axis_angle_to_matrix([0.0, 1.0, 0.0], 0.2))
+
+    def stream(axes):
+        n = 2
+        return CommandStream(
+            t=np.array([0.0, 1.0]), pose=np.tile(np.r_[0.5, 0.0, 0.3, q_cmd], (n, 1)),
+            twist=np.zeros((n, 6)), accel=np.zeros((n, 6)), wrench=np.zeros((n, 6)),
+            force_frame=np.tile(matrix_to_quat(R), (n, 1)),
+            force_axes=np.array([axes, [False] * 6]), stiffness=np.ones((n, 6)),
+            damping_ratio=np.ones((n, 6)), max_contact_wrench=np.ones((n, 6)),
+            max_force_axis_speed=np.ones((n, 2)), target_hold=np.zeros(n, bool))
+
+    meas = np.tile(np.r_[0.52, 0.01, 0.1, 1.0, 0.0, 0.0, 0.0], (2, 1))
+    t = np.array([0.5, 1.5])  # row 0 (force axes as given), row 1 (none)
+    out = hybrid_targets(stream([False, False, True, False, False, False]), t, meas)
+    z = R[:, 2]
+    d = meas[0, :3] - np.array([0.5, 0.0, 0.3])
+    np.testing.assert_allclose(out[0, :3], [0.5, 0.0, 0.3] + z * (z @ d), atol=1e-12)
+    np.testing.assert_allclose(out[1, :3], [0.5, 0.0, 0.3])  # no force axis: commanded
+    np.testing.assert_allclose(out[:, 3:], np.tile(q_cmd, (2, 1)))
+    full = hybrid_targets(stream([True, True, True, True, False, False]), t[:1], meas[:1])
+    np.testing.assert_allclose(full[0, :3], meas[0, :3], atol=1e-12)

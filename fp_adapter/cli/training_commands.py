@@ -10,9 +10,10 @@ import click
 
 from fp_adapter.cli.group import _check_output_dir, _emit, bench, cli
 
-TARGETS = click.Choice(["commanded", "measured"])  # fp_adapter.learning.local_dataset.TARGETS
+TARGETS = click.Choice(["commanded", "measured", "hybrid"])  # local_dataset.TARGETS
 TARGETS_HELP = ("Learn the motion targets from the demonstrations' commanded poses (their "
-                "command stream; an episode without one is an error) or their measured TCP poses.")
+                "command stream; an episode without one is an error), their measured TCP poses, "
+                "or hybrid: commanded, but measured along the command's force-controlled axes.")
 
 
 def _policy_file_or_spec(value: str | None) -> str | None:

@@ -494,7 +494,7 @@ def train_force_policy(demo_dir: str | os.PathLike, out_dir: str | os.PathLike,
         raise ValueError(f"{demo_dir}: no episode files (collect some with `fp-adapter collect`)")
     if s.targets not in TARGETS:
         raise ValueError(f"targets must be one of {TARGETS}, got {s.targets!r}")
-    if s.targets == "commanded":
+    if s.targets != "measured":
         require_command_streams(paths)
     tasks = sorted({load_episode(p).task for p in paths})
     bin_s = s.action_dt if f.bin_s is None else f.bin_s

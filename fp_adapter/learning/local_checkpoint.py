@@ -7,8 +7,9 @@ Layout (every file written atomically: a hidden temp file in the same directory,
         config.json          format, version, fp_adapter_version, ``model`` (the
                              :class:`~fp_adapter.learning.local_network.LocalPolicyConfig`: fully
                              describes the network), ``features`` (proprioception layout, dt, camera,
-                             label method, action_targets: "commanded" | "measured"; absent in
-                             checkpoints from before the command stream), ``phi`` (where phi
+                             label method, action_targets: "commanded" | "measured" |
+                             "hybrid"; absent in checkpoints from before the command
+                             stream), ``phi`` (where phi
                              comes from, its size), ``training``
                              (the run's settings and provenance), ``weights_sha256`` (of the
                              weights file) and ``checkpoint_sha256`` (:func:`checkpoint_digest`:
@@ -294,7 +295,7 @@ def save_checkpoint(directory: str | os.PathLike, net: LocalPolicyNet, phi: dict
                     label_method: str = "adaptive", action_targets: str = "commanded") -> Path:
     """Write ``model.safetensors`` then ``config.json`` (with ``weights_sha256`` and
     ``checkpoint_sha256``) into ``directory`` (created); ``action_targets``: whether the action
-    chunks were learned from the demonstrations' ``"commanded"`` or ``"measured"`` poses
+    chunks were learned from the demonstrations' ``"commanded"``, ``"measured"`` or ``"hybrid"`` poses
     (``features.action_targets``)."""
     d = Path(directory)
     d.mkdir(parents=True, exist_ok=True)

@@ -20,7 +20,11 @@ Every quantity here has one definition shared by training and deployment
   (:data:`TARGETS`, :func:`target_stream`) are the **commanded** pose targets of the episode's
   command stream by default (what the operator's leader device commanded: it leads the TCP
   while the environment pushes back, so a chunk learned from it builds the contact force the
-  demonstration built), or the **measured** TCP poses (the option that shows the difference).
+  demonstration built), or the **measured** TCP poses (the option that shows the difference), or
+  **hybrid**: the commanded pose, except along the command's force-controlled translational axes,
+  where the commanded position is arbitrary (the force loop, not the target, moves the tool
+  there) and the measured one is taken (orientation: commanded). For a position-only global
+  policy this is the one that reaches a surface that the operator pressed under force control.
 * **Targets** from the labels: the interaction frame relative to the TCP at ``t`` (labels with
   ``frame = "world"`` are re-expressed), the mask (IF axes), the reference wrench (IF axes, NaN
   where the mask is 0) and whether the frame is defined (mode not ``free``).
@@ -49,7 +53,7 @@ import cv2
 import numpy as np
 import torch
 
-from fp_adapter.data.command_stream import require_commands
+from fp_adapter.data.command_stream import CommandStream, require_commands
 from fp_adapter.data.labels import Labels, load_labels
 from fp_adapter.data.reader import Episode, load_episode
 from fp_adapter.data.schema import DemoFormatError
@@ -81,7 +85,7 @@ __all__ = [
 ]
 
 DT = 0.02  # s: the local policy's step (50 Hz)
-TARGETS = ("commanded", "measured")  # where the action chunk's poses come from
+TARGETS = ("commanded", "measured", "hybrid")  # where the action chunk's poses come from
 PROPRIO_FEATURES = (
     "dp_x", "dp_y", "dp_z",  # m, TCP(t) axes
     "r6_0", "r6_1", "r6_2", "r6_3", "r6_4", "r6_5",  # rot6d of R_t^T R_k
@@ -175,13 +179,33 @@ def target_stream(ep: Episode, targets: str) -> PoseStream:
     the command stream's pose target in force at each tick
     (:meth:`~fp_adapter.data.command_stream.CommandStream.pose_at`; a
     :class:`~fp_adapter.data.schema.DemoFormatError` for an episode without one, saying to
-    use measured targets or recollect), ``"measured"`` the recorded TCP poses."""
+    use measured targets or recollect), ``"measured"`` the recorded TCP poses, ``"hybrid"`` the
+    commanded pose with the measured position along the row's force-controlled translational
+    axes (:func:`hybrid_targets`)."""
     s = ep.state
     if targets == "measured":
         return PoseStream.from_pose7(s.t, s.tcp_pose)
     if targets == "commanded":
         return PoseStream.from_pose7(s.t, require_commands(ep).pose_at(s.t))
+    if targets == "hybrid":
+        return PoseStream.from_pose7(s.t, hybrid_targets(require_commands(ep), s.t, s.tcp_pose))
     raise ValueError(f"targets must be one of {TARGETS}, got {targets!r}")
+
+
+def hybrid_targets(commands: CommandStream, t: np.ndarray, measured: np.ndarray) -> np.ndarray:
+    """(N, 7) poses at times ``t`` (s): the commanded pose target, whose position along each
+    force-controlled translational axis of the row in force (its ``force_frame``, world axes) is
+    replaced by the ``measured`` (N, 7) TCP position's; orientation commanded."""
+    from fp_adapter.spatial import unit_quats_to_matrices
+
+    cmd = commands.pose_at(t)
+    i = commands.index_at(t)
+    F = unit_quats_to_matrices(commands.force_frame[i])  # (N, 3, 3): columns = axes, world
+    along = np.einsum("nji,nj->ni", F, measured[:, :3] - cmd[:, :3])  # force-frame components
+    along *= commands.force_axes[i, :3]
+    out = cmd.copy()
+    out[:, :3] += np.einsum("nij,nj->ni", F, along)
+    return out
 
 
 def prepare_image(rgb: np.ndarray, size: int) -> np.ndarray:

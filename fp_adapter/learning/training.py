@@ -97,7 +97,7 @@ class TrainConfig:
     ``grad_clip`` (max gradient norm; 0 = off), ``eval_batch_size``, ``loss`` weights,
     ``force_scale`` (log-uniform range of the per-sample factor on the force history:
     :meth:`~fp_adapter.learning.local_dataset.LocalDataset.batch`), ``targets`` (where the action chunks
-    come from: ``"commanded"`` or ``"measured"``,
+    come from: ``"commanded"``, ``"measured"`` or ``"hybrid"``,
     :data:`~fp_adapter.learning.local_dataset.TARGETS`)."""
 
     epochs: int = 10
@@ -398,7 +398,7 @@ def train(data_dir: str | os.PathLike, out_dir: str | os.PathLike,
     paths = list_episodes(data_dir, required=True)
     if episode_filter is not None:
         paths = episode_filter(paths)
-    if cfg.targets == "commanded":
+    if cfg.targets != "measured":
         require_command_streams(paths)
     train_paths, val_paths = split_episodes(paths, cfg.val_fraction, cfg.seed)
     prev = None

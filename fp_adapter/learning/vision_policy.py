@@ -118,7 +118,7 @@ class VisionPolicyConfig:
 @dataclass(frozen=True)
 class TrainSettings:
     """Training hyper-parameters (``lr`` for Adam, ``threads`` torch CPU threads, ``seed``,
-    ``targets`` where the chunks come from: ``"commanded"`` or ``"measured"``)."""
+    ``targets`` where the chunks come from: one of ``local_dataset.TARGETS``)."""
 
     epochs: int = 30
     batch_size: int = 64
@@ -639,7 +639,7 @@ def train_vision_policy(demo_dir: str | os.PathLike, out_dir: str | os.PathLike,
     paths = list_episodes(demo_dir, required=True)
     if s.targets not in TARGETS:
         raise ValueError(f"targets must be one of {TARGETS}, got {s.targets!r}")
-    if s.targets == "commanded":
+    if s.targets != "measured":
         require_command_streams(paths)
     tasks = sorted({load_episode(p).task for p in paths})
     torch.set_num_threads(s.threads)
