@@ -9,8 +9,7 @@ Layout (every file written atomically: a hidden temp file in the same directory,
                              describes the network), ``features`` (proprioception layout, dt, camera,
                              label method, action_targets: "commanded" | "measured" |
                              "hybrid"; absent in checkpoints from before the command
-                             stream), ``phi`` (where phi
-                             comes from, its size), ``training``
+                             stream), ``phi`` (where phi comes from, its size), ``training``
                              (the run's settings and provenance), ``weights_sha256`` (of the
                              weights file) and ``checkpoint_sha256`` (:func:`checkpoint_digest`:
                              the canonical JSON of everything else in config.json together with

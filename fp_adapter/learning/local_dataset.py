@@ -23,8 +23,9 @@ Every quantity here has one definition shared by training and deployment
   demonstration built), or the **measured** TCP poses (the option that shows the difference), or
   **hybrid**: the commanded pose, except along the command's force-controlled translational axes,
   where the commanded position is arbitrary (the force loop, not the target, moves the tool
-  there) and the measured one is taken (orientation: commanded). For a position-only global
-  policy this is the one that reaches a surface that the operator pressed under force control.
+  there) and the measured one is taken (orientation: commanded); meant for a position-only
+  global policy, which otherwise learns targets that stop short of a surface the operator
+  pressed under force control (docs/evaluation.md, "Commanded targets").
 * **Targets** from the labels: the interaction frame relative to the TCP at ``t`` (labels with
   ``frame = "world"`` are re-expressed), the mask (IF axes), the reference wrench (IF axes, NaN
   where the mask is 0) and whether the frame is defined (mode not ``free``).
