@@ -349,3 +349,25 @@ def test_zero_force_evaluations_are_filed_apart():
         "push-and-flip__pybullet__global+scheduler__foar-global"
     assert result_name(ablated, "foar-global", None) == \
         "push-and-flip__pybullet__global+scheduler__foar-global__zero-force"
+
+
+def test_a_zero_force_result_records_its_options_and_is_written_apart(tmp_path):
+    """The result of `eval --option zero_force=true` says so (``policy_options``) and is filed
+    under its own name, beside the plain result, never over it."""
+    import json
+
+    from fp_adapter.evaluation.eval_runs import write_results
+    from fp_adapter.evaluation.results import EvalResult
+
+    src = ROOT / "docs" / "results" / "v4" / "scrape-hard__pybullet__global__foar-global.json"
+    plain = json.loads(src.read_text())
+    plain.pop("name"), plain.pop("command")
+    ablated = {**plain, "policy_options": {"checkpoint": "CK", "zero_force": "true"}}
+    w1 = write_results(dict(plain), tmp_path, plot=False)
+    w2 = write_results(dict(ablated), tmp_path, plot=False)
+    names = sorted(p.name for p in tmp_path.glob("*.json"))
+    assert names == ["scrape-hard__pybullet__global__foar-global.json",
+                     "scrape-hard__pybullet__global__foar-global__zero-force.json"], (w1, w2)
+    back = json.loads((tmp_path / names[1]).read_text())
+    assert back["policy_options"]["zero_force"] == "true"
+    assert EvalResult.from_json(back, names[1]).to_json()["policy_options"] == back["policy_options"]

@@ -329,6 +329,8 @@ def run_eval(spec: RunSpec, on_trial: Callable[[dict], None] | None = None) -> d
                 "disturbance": _effective_disturbance(spec.disturbance),
                 "workers": spec.workers,
                 "executor": spec.executor})
+    if spec.options:  # the policy factory's options (a checkpoint, the zero-force ablation)
+        res["policy_options"] = dict(spec.options)
     if spec.demos is not None:
         _add_band(res, spec.demos)
     return res
@@ -384,7 +386,8 @@ def write_results(res: dict, out_dir: str | os.PathLike, command: str | None = N
     labels = res.get("local_labels")
     spec_like = _NameSpec(res["task"], res["backend"], res["method"], res["variant"],
                           res.get("disturbance"), res.get("contact_gate_n"), res.get("router"),
-                          (res.get("controller_limits") or {}).get("source") == "override")
+                          (res.get("controller_limits") or {}).get("source") == "override",
+                          res.get("policy_options"))
     phi = res.get("phi_source", res.get("local_phi"))
     name = result_name(spec_like, res.get("policy_label", res["policy"]), labels,  # type: ignore[arg-type]
                        phi, res.get("local_train_backend"))
@@ -445,6 +448,7 @@ class _NameSpec:
     contact_gate_n: float | None = None
     router: str | None = None
     controller_limits: bool = False
+    options: dict | None = None
 
 
 def _write_json_atomic(path: Path, obj: Any) -> None:

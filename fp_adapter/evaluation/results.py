@@ -230,6 +230,7 @@ class EvalResult:
     phi_source: str | None = _f((str, None), None, omit=True)
     seed_warning: str | None = _f((str, None), None)
     plugin: str | None = _f((str, None), None, omit=True)
+    policy_options: dict | None = _f((dict, None), None, omit=True)  # KEY=VALUE of --option
     validation: dict | None = _f((dict, None), None, omit=True)
     disturbance: dict | None = _f((dict, None))
     workers: int | None = _f((int, None), None, omit=True)
