@@ -342,3 +342,17 @@ def test_write_report_is_atomic_and_matches_build_report(tmp_path, results):
     with pytest.raises(ValueError, match="no result files"):
         write_report(empty, tmp_path / "r2.md")
     assert not (tmp_path / "r2.md").exists()
+
+
+def test_the_zero_force_ablation_is_its_own_row():
+    """A run with --option zero_force=true (``policy_options``) never pools with the plain run of
+    the same policy; other options (a checkpoint) do not split rows."""
+    plain = _result([1.0, 0.0], method="global", policy="foar-global", seed0=20000)
+    plain["policy_options"] = {"checkpoint": "CK"}
+    ablated = _result([1.0, 1.0], method="global", policy="foar-global", seed0=20000)
+    ablated["policy_options"] = {"checkpoint": "CK", "zero_force": "true"}
+    other = _result([0.0, 0.0], method="global", policy="foar-global", seed0=20002)
+    groups = group_results([plain, ablated, other])
+    assert [(g.policy, g.n) for g in groups] == [("foar-global", 4),
+                                                 ("foar-global (zero force)", 2)]
+    assert "| foar-global (zero force) |" in build_report([plain, ablated])

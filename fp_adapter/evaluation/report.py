@@ -204,8 +204,11 @@ class Group:
 
 def _policy(r: Mapping[str, Any]) -> str:
     """The policy a row names: ``policy_label`` (the reference / installed name or the plug-in
-    file's stem) where the result has it, else ``policy`` (older results)."""
-    return str(r.get("policy_label") or r["policy"])
+    file's stem) where the result has it, else ``policy`` (older results); ``(zero force)``
+    appended for the zero-force ablation (``policy_options``), which is its own configuration."""
+    name = str(r.get("policy_label") or r["policy"])
+    zero = str((r.get("policy_options") or {}).get("zero_force", "")).strip().lower()
+    return f"{name} (zero force)" if zero in ("true", "1", "yes") else name
 
 
 def _phi(r: Mapping[str, Any]) -> str | None:
