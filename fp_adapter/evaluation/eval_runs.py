@@ -53,7 +53,7 @@ from typing import Any
 import numpy as np
 
 from fp_adapter.data.seeds import overlap_warning
-from fp_adapter.evaluation.results import EvalResult
+from fp_adapter.evaluation.results import EvalResult, is_zero_force
 from fp_adapter.evaluation.rollout import resolve_task, summarize
 from fp_adapter.evaluation.run_spec import (
     EXECUTORS,
@@ -111,8 +111,7 @@ def result_name(spec: RunSpec, policy: str, labels: str | None, local_phi: str |
             parts.append(f"gate{gate:g}N")
     if getattr(spec, "controller_limits", None):
         parts.append("limits-override")
-    options = getattr(spec, "options", None) or {}
-    if str(options.get("zero_force", "")).strip().lower() in ("true", "1", "yes"):
+    if is_zero_force(getattr(spec, "options", None)):
         parts.append("zero-force")  # the ablation of the force-aware baselines (issue 16)
     return "__".join(_slug(p) for p in parts)
 

@@ -40,7 +40,7 @@ from typing import Any
 import numpy as np
 from scipy import stats
 
-from fp_adapter.evaluation.results import FLIP, EvalResult
+from fp_adapter.evaluation.results import FLIP, EvalResult, is_zero_force
 from fp_adapter.methods import RUN_METHODS
 
 __all__ = [
@@ -207,8 +207,7 @@ def _policy(r: Mapping[str, Any]) -> str:
     file's stem) where the result has it, else ``policy`` (older results); ``(zero force)``
     appended for the zero-force ablation (``policy_options``), which is its own configuration."""
     name = str(r.get("policy_label") or r["policy"])
-    zero = str((r.get("policy_options") or {}).get("zero_force", "")).strip().lower()
-    return f"{name} (zero force)" if zero in ("true", "1", "yes") else name
+    return f"{name} (zero force)" if is_zero_force(r.get("policy_options")) else name
 
 
 def _phi(r: Mapping[str, Any]) -> str | None:

@@ -29,10 +29,17 @@ from typing import Any
 
 from fp_adapter.methods import RUN_METHODS
 
-__all__ = ["TrialResult", "EvalResult", "FLIP", "DISTURBANCE_KEYS", "json_keys"]
+__all__ = ["TrialResult", "EvalResult", "FLIP", "DISTURBANCE_KEYS", "json_keys", "is_zero_force"]
 
 FLIP = "push-and-flip"
 DISTURBANCE_KEYS = ("force", "duration_s", "link", "trigger", "delay_s")
+
+
+def is_zero_force(options: Mapping[str, Any] | None) -> bool:
+    """Whether a run's policy options (``--option KEY=VALUE``, a result's ``policy_options``)
+    ask for the zero-force ablation of a force-aware baseline (``zero_force=true``, as
+    :func:`fp_adapter.learning.force_global_policy.parse_bool` reads it): a result of its own."""
+    return str((options or {}).get("zero_force", "")).strip().lower() in ("true", "1", "yes")
 NUM = "number"  # a finite int or float, not a bool
 
 

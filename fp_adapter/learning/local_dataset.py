@@ -197,8 +197,6 @@ def hybrid_targets(commands: CommandStream, t: np.ndarray, measured: np.ndarray)
     """(N, 7) poses at times ``t`` (s): the commanded pose target, whose position along each
     force-controlled translational axis of the row in force (its ``force_frame``, world axes) is
     replaced by the ``measured`` (N, 7) TCP position's; orientation commanded."""
-    from fp_adapter.spatial import unit_quats_to_matrices
-
     cmd = commands.pose_at(t)
     i = commands.index_at(t)
     F = unit_quats_to_matrices(commands.force_frame[i])  # (N, 3, 3): columns = axes, world

@@ -61,6 +61,8 @@ class PlugExpert(Expert):
             self.f_touch = float(rng.uniform(8.0, 15.0))  # N along the axis at the touch
 
     def _entrance(self, standoff: float, miss: np.ndarray | None = None) -> np.ndarray:
+        """World point (m) ``standoff`` m in front of the hole's entrance along its axis, at the
+        operator's residual offset plus ``miss`` (m, socket x and y) beside it."""
         off = self.offset if miss is None else self.offset + miss
         lateral = self.R[:, 0] * off[0] + self.R[:, 1] * off[1]
         return self.o + lateral - standoff * self.a
