@@ -19,7 +19,7 @@ from fp_adapter_sims.experts import EXPERTS, make_expert
 from fp_adapter_sims.experts import run_expert as run_expert_episode
 from fp_adapter_sims.tasks import TASKS, make_task
 from fp_adapter_sims.tasks.base import StageTracker
-from fp_adapter_sims.tasks.plug import K_LATCH, LATCH
+from fp_adapter_sims.tasks.plug import K_LATCH, LATCH, socket_parts
 
 
 def run_expert(task_name: str, backend: str, seed: int, render: bool = False):
@@ -228,6 +228,57 @@ def test_plug_expert_recovers_from_a_touch_beside_the_hole():
         make_expert("plug", {"recovery_fraction": "2"})
     with pytest.raises(ValueError, match="push-and-flip expert .* has no option"):
         make_expert("push-and-flip", {"recovery_fraction": "1"})
+
+
+def test_socket_chamfer_faces_run_from_the_hole_edge_to_the_widened_face():
+    """Each lead-in plate's inner face is the 45° plane through the hole's edge at depth c and
+    the widened edge at the face (socket frame), its normal points up and to the axis, and the
+    tight socket (c = 0) is the five boxes of the socket before the chamfer."""
+    hw, c = 0.0126, 0.004
+    parts = socket_parts(hw, c)
+    for side, u in (("px", [1, 0, 0]), ("py", [0, 1, 0]), ("nx", [-1, 0, 0]), ("ny", [0, -1, 0])):
+        half, centre, rot, normal = parts[f"socket_chamfer_{side}"]
+        u = np.array(u, float)
+        assert np.allclose(rot.T @ rot, np.eye(3)) and np.linalg.det(rot) == pytest.approx(1.0)
+        assert np.allclose(normal, (np.array([0, 0, 1.0]) - u) / math.sqrt(2))
+        for p in (hw * u + [0, 0, -c], (hw + c) * u, (hw + c / 2) * u + [0, 0, -c / 2]):
+            local = rot.T @ (p - centre)  # on the face x = -half[0], within its extent
+            assert local[0] == pytest.approx(-half[0], abs=1e-12)
+            assert abs(local[2]) <= half[2] + 1e-12
+        assert normal @ (centre - (hw + c / 2) * u - [0, 0, -c / 2]) < 0  # the plate is behind it
+    tight = socket_parts(hw, 0.0)
+    assert sorted(tight) == ["socket_bottom", "socket_wall_nx", "socket_wall_ny", "socket_wall_px",
+                             "socket_wall_py"]
+    assert tight["socket_wall_px"][0] == ((0.04 - hw) / 2, 0.04, 0.015)
+    with pytest.raises(ValueError, match="chamfer 0.03 m must be in"):
+        socket_parts(hw, 0.03)
+
+
+@pytest.mark.parametrize("variant, plugged", [("default", True), ("tight", False)])
+def test_plug_chamfer_guides_a_touch_beside_the_hole_in(variant, plugged):
+    """The expert's insertion structure (position along the axis, zero force across it), aimed
+    3.5 mm beside the hole: the chamfer's normal force moves the plug into the hole and it plugs
+    in; without the chamfer (variant ``tight``) the plug stays on the face."""
+    task = make_task("plug")
+    task.set_variant(variant)
+    env = TaskEnv(task, "pybullet")
+    obs, info = env.reset(seed=4)
+    assert env.params["chamfer_mm"] == (4.0 if variant == "default" else 0.0)
+    expert = make_expert("plug")
+    expert.reset(env, np.random.default_rng(7))
+    expert.offset = 3.5e-3 * np.array([math.cos(0.6), math.sin(0.6)])
+    first = None
+    while True:
+        obs, _, terminated, truncated, info = env.step(expert.act(obs, info))
+        s = env.task.tip_in_socket(env.be)
+        if first is None and np.linalg.norm(obs["wrench"][:3]) > 3.0:
+            first = math.hypot(s[0], s[1])
+        if terminated or truncated:
+            break
+    env.close()
+    assert first == pytest.approx(3.5e-3, abs=0.5e-3), "the first touch is beside the hole"
+    assert bool(info["stages"]["plug_in"] >= 1.0) is plugged, info["stages"]
+    assert bool(info["stages"]["match"]) is plugged
 
 
 def test_plug_gt_x_is_the_insertion_axis_and_the_push():

@@ -2,7 +2,13 @@
 
 The socket is a block with a square hole (24 mm plug, ``clearance`` per side), mounted on a
 pedestal, its face tilted up to 15 degrees and turned about the vertical; walls and bottom are
-compliant (``contact_stiffness``, the task's documented parameter). Between ``latch_depth`` (8 mm)
+compliant (``contact_stiffness``, the task's documented parameter). The hole's entrance has a 45°
+lead-in chamfer ``chamfer_mm`` (4 mm) per side, as a charger socket's housing has: a plug that
+touches within 4 mm (plus the clearance) of the axis lands on the chamfer, whose normal force points
+it to the hole, and a hybrid controller that is compliant across the axis slides in (the paper's
+challenge 2, "sensing incorrect contact ... and adjusting ... based on force feedback"). Variant
+``tight`` has no chamfer: the socket of the figures before it (``docs/evaluation.md``), whose
+sub-millimetre entrance no 64 px view resolves. Between ``latch_depth`` (8 mm)
 and 24 mm of insertion a latch resists with ``resistance_n``: elasto-plastic (stick-slip) friction
 along the axis applied to the plug (privileged task physics, standing in for the charger's contact
 springs). An anchor follows the plug through a stiff spring ``k_latch``; while the spring force is
@@ -39,9 +45,60 @@ PLUG_HALF = 0.012  # m, half side of the square plug
 HOLE_DEPTH = 0.03  # m
 BLOCK_HALF = 0.04  # m, half side of the socket block
 BLOCK_DEPTH = 0.05  # m
+CHAMFER_MM = 4.0  # mm, depth and width of the 45 degree lead-in per side
 LATCH = (0.008, 0.024)  # m, depth range of the resistance
 K_LATCH = 2.0e4  # N/m, stick stiffness of the latch (k dt^2 / m << 1 at 1 kHz)
 C_LATCH = 150.0  # N*s/m, damping while sticking
+
+
+def socket_parts(hw: float, chamfer: float) -> dict[str, tuple]:
+    """The socket's boxes in the socket frame S (origin at the centre of the entrance, z the
+    outward face normal): name -> (half extents m, centre m, rotation in S, surface normal in S
+    along which the part is compliant).
+
+    ``hw``: the hole's half width (m); ``chamfer``: the 45° lead-in's depth and width (m, 0 for
+    none). With a chamfer the walls are two layers: below ``-chamfer`` the hole's width, above it
+    widened by ``chamfer`` per side, and one slanted plate per side whose face runs from the hole's
+    edge at depth ``chamfer`` to the widened edge at the face. The plates overlap at the corners,
+    where their faces meet in the funnel's valley.
+    """
+    B, D, c = BLOCK_HALF, HOLE_DEPTH, chamfer
+    if not 0.0 <= c < min(D, B - hw):
+        raise ValueError(f"plug socket: chamfer {c} m must be in [0, {min(D, B - hw)}) m")
+    eye = np.eye(3)
+    parts: dict[str, tuple] = {
+        "socket_bottom": ((B, B, (BLOCK_DEPTH - D) / 2), np.array([0, 0, -(D + BLOCK_DEPTH) / 2]),
+                          eye, eye[2]),
+    }
+
+    def walls(tag: str, w: float, z0: float, z1: float) -> None:
+        """Four walls around an opening of half width ``w`` between depths z0 > z1 (m)."""
+        hz, zc = (z0 - z1) / 2, (z0 + z1) / 2
+        parts[f"socket_wall_px{tag}"] = (((B - w) / 2, B, hz), np.array([(B + w) / 2, 0, zc]), eye,
+                                         eye[0])
+        parts[f"socket_wall_nx{tag}"] = (((B - w) / 2, B, hz), np.array([-(B + w) / 2, 0, zc]), eye,
+                                         eye[0])
+        parts[f"socket_wall_py{tag}"] = ((w, (B - w) / 2, hz), np.array([0, (B + w) / 2, zc]), eye,
+                                         eye[1])
+        parts[f"socket_wall_ny{tag}"] = ((w, (B - w) / 2, hz), np.array([0, -(B + w) / 2, zc]), eye,
+                                         eye[1])
+
+    if c == 0.0:
+        walls("", hw, 0.0, -D)
+        return parts
+    walls("", hw, -c, -D)
+    walls("_top", hw + c, 0.0, -c)
+    s2 = math.sqrt(0.5)
+    # +x plate: local x into the material, local y along S's y, local z up the slope.
+    m, t = np.array([s2, 0.0, -s2]), np.array([s2, 0.0, s2])
+    rot_px = np.column_stack([m, eye[1], t])
+    centre_px = np.array([hw + c / 2, 0.0, -c / 2]) + m * c / 2
+    half = (c / 2, hw + c, c * s2)
+    for k, side in enumerate(("px", "py", "nx", "ny")):
+        rz = axis_angle_to_matrix([0, 0, 1], k * math.pi / 2)
+        parts[f"socket_chamfer_{side}"] = (half, rz @ centre_px, rz @ rot_px,
+                                           rz @ np.array([-s2, 0.0, s2]))
+    return parts
 
 
 class Plug(Task):
@@ -52,6 +109,7 @@ class Plug(Task):
     duration_s = 16.0
     power_source_prior = {"free": "structural", "insertion": "dissipative"}
     force_band_n = (60.0, 110.0)
+    variants = {"default": {}, "tight": {"chamfer_mm": 0.0}}
     #: The latch needs a sustained 65-80 N along the insertion axis, which the hole leaves
     #: position-controlled (Table I): the Cartesian impedance builds it from the lag of the
     #: target. As the expert commands it: 7000 N/m along tool z (the insertion axis; the top of the
@@ -79,6 +137,7 @@ class Plug(Task):
             "friction": u(0.15, 0.3),
             "contact_stiffness": float(u(4e4, 7e4)),
             "socket_rgba": [float(u(0.1, 0.3)), float(u(0.1, 0.3)), float(u(0.1, 0.3)), 1.0],
+            "chamfer_mm": CHAMFER_MM,  # not drawn: the socket's design, fixed per variant
         }
 
     # -- geometry --------------------------------------------------------------------------------
@@ -100,21 +159,12 @@ class Plug(Task):
         hw = PLUG_HALF + p["clearance_mm"] * 1e-3
         k = p["contact_stiffness"]
         rgba = tuple(p["socket_rgba"])
-        B, D = BLOCK_HALF, HOLE_DEPTH
-        parts = {  # name: (half extents, centre in the socket frame, compliance axis in S)
-            "socket_bottom": ((B, B, (BLOCK_DEPTH - D) / 2), (0, 0, -(D + BLOCK_DEPTH) / 2), 2),
-            "socket_wall_px": (((B - hw) / 2, B, D / 2), ((B + hw) / 2, 0, -D / 2), 0),
-            "socket_wall_nx": (((B - hw) / 2, B, D / 2), (-(B + hw) / 2, 0, -D / 2), 0),
-            "socket_wall_py": ((hw, (B - hw) / 2, D / 2), (0, (B + hw) / 2, -D / 2), 1),
-            "socket_wall_ny": ((hw, (B - hw) / 2, D / 2), (0, -(B + hw) / 2, -D / 2), 1),
-        }
-        q = tuple(matrix_to_quat(R))
-        for name, (half, centre, axis) in parts.items():
-            c = o + R @ np.array(centre, dtype=float)
-            backend.add_object(ObjectSpec(name, "box", tuple(half), pose=(*c, *q), rgba=rgba,
-                                          friction=p["friction"], contact_stiffness=k,
+        for name, (half, centre, rot, normal) in socket_parts(hw, p["chamfer_mm"] * 1e-3).items():
+            pose = (*(o + R @ centre), *matrix_to_quat(R @ rot))
+            backend.add_object(ObjectSpec(name, "box", tuple(map(float, half)), pose=pose,
+                                          rgba=rgba, friction=p["friction"], contact_stiffness=k,
                                           contact_damping=2 * 0.7 * math.sqrt(k * 2.0),
-                                          compliance_axis=tuple(R[:, axis])))
+                                          compliance_axis=tuple(R @ normal)))
         bottom = o - R[:, 2] * BLOCK_DEPTH
         ped_h = max(bottom[2] - TABLE_TOP - 0.01, 0.01)
         backend.add_object(ObjectSpec("pedestal", "box", (0.03, 0.03, ped_h / 2),
