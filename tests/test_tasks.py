@@ -220,7 +220,7 @@ def test_plug_expert_recovers_from_a_touch_beside_the_hole():
     env.close()
     assert not off.miss.any() and np.array_equal(plain.offset, off.offset)
     assert plain.v_insert == off.v_insert and plain.stiffness == off.stiffness
-    with pytest.raises(ValueError, match="has no option 'recovery'; its options: recovery_fraction"):
+    with pytest.raises(ValueError, match="has no option 'recovery'; its options: aim_error_mm, recovery_fraction"):
         make_expert("plug", {"recovery": "1"})
     with pytest.raises(ValueError, match=r"recovery_fraction='a lot' is not a float"):
         make_expert("plug", {"recovery_fraction": "a lot"})
@@ -228,6 +228,31 @@ def test_plug_expert_recovers_from_a_touch_beside_the_hole():
         make_expert("plug", {"recovery_fraction": "2"})
     with pytest.raises(ValueError, match="push-and-flip expert .* has no option"):
         make_expert("push-and-flip", {"recovery_fraction": "1"})
+
+
+def test_plug_expert_aim_error_lands_on_the_chamfer_and_slides_in():
+    """aim_error_mm = 4: the operator aims within 4 mm of the axis, beyond the clearance, and
+    the chamfer guides the plug in; 0 keeps every draw of the aligned expert."""
+    env = TaskEnv(make_task("plug"), "pybullet")
+    env.reset(seed=2)
+    expert = make_expert("plug", {"aim_error_mm": "4"})
+    expert.reset(env, np.random.default_rng(2 + 10**6))
+    aim = float(np.linalg.norm(expert.offset))
+    env.close()
+    assert 0.8e-3 < aim <= 4e-3, "this seed aims beyond the clearance, within the chamfer"
+    env = TaskEnv(make_task("plug"), "pybullet")
+    _, info = run_expert_episode(env, 2, options={"aim_error_mm": "4"})
+    env.close()
+    assert info["stages"]["plug_in"] == 1.0, info["stages"]
+    env = TaskEnv(make_task("plug"), "pybullet")
+    env.reset(seed=2)
+    plain, zero = make_expert("plug"), make_expert("plug", {"aim_error_mm": 0.0})
+    plain.reset(env, np.random.default_rng(7))
+    zero.reset(env, np.random.default_rng(7))
+    env.close()
+    assert np.array_equal(plain.offset, zero.offset) and plain.v_insert == zero.v_insert
+    with pytest.raises(ValueError, match=r"aim_error_mm must be in \[0, 4.5\]"):
+        make_expert("plug", {"aim_error_mm": "6"})
 
 
 def test_socket_chamfer_faces_run_from_the_hole_edge_to_the_widened_face():

@@ -26,15 +26,24 @@ class PlugExpert(Expert):
     Option ``recovery_fraction`` (0-1, default 0): the share of episodes whose first touch lands
     1-8 mm beside the hole (the errors of the learned vision-only approach), pushed on at 8-15 N
     until it is felt; the expert then lifts off onto the hole's axis and inserts as usual.
-    Demonstrations of a recovery that the aligned expert never shows."""
+    Demonstrations of a recovery that the aligned expert never shows.
 
-    OPTIONS = {"recovery_fraction": float}
+    Option ``aim_error_mm`` (0-4.5, default 0): the operator aims the plug up to this far (mm,
+    uniform over the disc) beside the hole's axis instead of within the clearance, as a person
+    does who relies on the socket's lead-in chamfer: the plug touches the chamfer and the
+    insertion structure (zero force across the axis) slides it in. Demonstrations of that slide."""
 
-    def __init__(self, recovery_fraction: float = 0.0) -> None:
+    OPTIONS = {"recovery_fraction": float, "aim_error_mm": float}
+
+    def __init__(self, recovery_fraction: float = 0.0, aim_error_mm: float = 0.0) -> None:
         if not 0.0 <= recovery_fraction <= 1.0:
             raise ValueError(f"plug expert: recovery_fraction must be in [0, 1], got "
                              f"{recovery_fraction}")
+        if not 0.0 <= aim_error_mm <= 4.5:
+            raise ValueError(f"plug expert: aim_error_mm must be in [0, 4.5] (the chamfer's "
+                             f"reach), got {aim_error_mm}")
         self.recovery_fraction = float(recovery_fraction)
+        self.aim_error = float(aim_error_mm) * 1e-3
 
     def reset(self, env, rng) -> None:
         super().reset(env, rng)
@@ -59,6 +68,9 @@ class PlugExpert(Expert):
             ang = rng.uniform(0.0, 2.0 * np.pi)
             self.miss = rng.uniform(0.001, 0.008) * np.array([np.cos(ang), np.sin(ang)])
             self.f_touch = float(rng.uniform(8.0, 15.0))  # N along the axis at the touch
+        if self.aim_error > 0.0:  # after the recovery's draws, for the same reason
+            ang, r = rng.uniform(0.0, 2.0 * np.pi), self.aim_error * np.sqrt(rng.uniform())
+            self.offset = r * np.array([np.cos(ang), np.sin(ang)])
 
     def _entrance(self, standoff: float, miss: np.ndarray | None = None) -> np.ndarray:
         """World point (m) ``standoff`` m in front of the hole's entrance along its axis, at the
