@@ -69,3 +69,42 @@ def test_shipped_pair_reaches_its_documented_success(task):
     assert sum(bool(tr["controller_fault"]) for tr in res["per_trial"]) <= len(faulted & set(seeds))
     assert res["free_space_engagements"] == 0
     assert res["local_authority_fraction"] > 0.0
+
+
+#: shipped force-aware baseline checkpoint -> the documented 20-trial row it produced
+BASELINE_ROWS = {
+    "vision_force_global_push-and-flip": "v5/push-and-flip__pybullet__global__vision-force-global",
+    "foar_global_push-and-flip": "v5/push-and-flip__pybullet__global__foar-global",
+    "vision_force_global_plug": "v6/plug__pybullet__global__vision-force-global",
+    "foar_global_plug": "v6/plug__pybullet__global__foar-global",
+    "vision_force_global_scrape-easy": "v5/scrape-easy__pybullet__global__vision-force-global",
+    "foar_global_scrape-easy": "v5/scrape-easy__pybullet__global__foar-global",
+}
+
+
+@pytest.mark.parametrize("name", sorted(BASELINE_ROWS))
+def test_shipped_baselines_load_from_the_plugin_and_have_their_documented_row(name):
+    """Each shipped force-aware baseline is what `--policy vision-force-global|foar-global
+    --task T` finds with no option, loads (and with zero force), was trained on demonstration
+    seeds only, and has the documented row that it produced."""
+    from fp_adapter.data.seeds import VALIDATION_SEEDS
+    from fp_adapter.learning.force_global_policy import (
+        ForceGlobalPolicy,
+        checkpoint_for,
+        load_global_checkpoint,
+    )
+    from fp_adapter_plugins import foar_global, vision_force_global
+
+    prefix, task = name.rsplit("_", 1)
+    module = {"vision_force_global": vision_force_global, "foar_global": foar_global}[prefix]
+    kind = {"vision_force_global": "vision-force", "foar_global": "foar"}[prefix]
+    path = checkpoint_for(task, {}, prefix, module.ENV_CHECKPOINT, module.SHIPPED)
+    assert path == CHECKPOINTS / name
+    for zero in (False, True):
+        assert isinstance(load_global_checkpoint(path, zero_force=zero), ForceGlobalPolicy)
+    conf = json.loads((path / "config.json").read_text())
+    assert conf["training"]["force_kind"] == kind
+    assert max(conf["training"]["demo_seeds"]) < VALIDATION_SEEDS.start
+    row = json.loads((RESULTS / f"{BASELINE_ROWS[name]}.json").read_text())
+    assert row["task"] == task and row["trials"] == 20 and row["seed"] == 20000
+    assert row["policy"] == prefix.replace("_", "-")

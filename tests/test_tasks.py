@@ -220,7 +220,8 @@ def test_plug_expert_recovers_from_a_touch_beside_the_hole():
     env.close()
     assert not off.miss.any() and np.array_equal(plain.offset, off.offset)
     assert plain.v_insert == off.v_insert and plain.stiffness == off.stiffness
-    with pytest.raises(ValueError, match="has no option 'recovery'; its options: aim_error_mm, recovery_fraction"):
+    with pytest.raises(ValueError,
+                       match="has no option 'recovery'; its options: aim_error_mm, recovery_fraction"):
         make_expert("plug", {"recovery": "1"})
     with pytest.raises(ValueError, match=r"recovery_fraction='a lot' is not a float"):
         make_expert("plug", {"recovery_fraction": "a lot"})
