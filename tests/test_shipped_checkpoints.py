@@ -24,7 +24,7 @@ SEEDS = 4  # the first held-out layouts, 20000-20003
 DOCUMENTED = {
     "push-and-flip": "v2/push-and-flip__pybullet__force-policy__vision-global__phi-vision-global",
     "plug": "v6/plug__pybullet__force-policy__vision-global__phi-vision-global",
-    "scrape-easy": "v4/scrape-easy__pybullet__force-policy__vision-global__phi-vision-global",
+    "scrape-easy": "v6/scrape-easy__pybullet__force-policy__vision-global__phi-vision-global",
     "scrape-hard": "v4/scrape-hard__pybullet__force-policy__vision-global__phi-vision-global",
 }
 
