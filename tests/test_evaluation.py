@@ -275,3 +275,15 @@ def test_eval_json_carries_the_in_rollout_local_latency_and_error_counts(tiny_ck
     assert res["local_inference_errors"] == 0 and res["global_inference_failures"] == 0
     assert res["local_fallback_trials"] == 0 and res["seed_warning"] is None
     assert res["phi_source"] == "derived" and res["validation"]["local"]["phi_dim"] == 96
+
+
+def test_local_phi_names_the_frozen_policy_of_the_checkpoint():
+    from fp_adapter.evaluation.run_spec import _phi_name
+
+    assert _phi_name({"source": "derived"}) == "derived"
+    assert _phi_name({"policy": "plugins/vision_global.py: vision-global (learned; policy "
+                                "'vision-global')"}) == "vision-global"
+    served = "ws://127.0.0.1:8000: openpi-127.0.0.1-8000 (openpi server ws://127.0.0.1:8000)"
+    assert _phi_name({"policy": served, "source": "policy"}) == "openpi-127.0.0.1-8000"
+    ckpt = "lerobot:/r/act/checkpoints/last/pretrained_model: lerobot-act-last (LeRobot ...)"
+    assert _phi_name({"policy": ckpt}) == "lerobot-act-last"

@@ -114,10 +114,13 @@ def test_bad_settings_are_errors_naming_the_option():
 
 
 def test_export_round_trips_through_lerobot_dataset(demos, tmp_path):
-    pytest.importorskip("ledataset", reason="needs the extra: pip install 'fp-adapter[lerobot]'")
-    from ledataset.datasets.lerobot_dataset import LeRobotDataset
-
     from fp_adapter.cli import main
+    from fp_adapter.data.lerobot_export import require_lerobot_dataset
+
+    try:  # the standalone library (fp-adapter[lerobot]) or LeRobot's own environment
+        LeRobotDataset = require_lerobot_dataset()
+    except RuntimeError as exc:
+        pytest.skip(f"needs the extra: pip install 'fp-adapter[lerobot]' ({exc})")
 
     out = tmp_path / "lerobot"
     assert main(["export", "lerobot", str(demos), str(out), "--json"]) == 0

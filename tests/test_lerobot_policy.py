@@ -20,10 +20,15 @@ from fp_adapter.serving.serve import sample_observation
 
 class FakeACT(torch.nn.Module):
     """Records its batch; predicts 4 unnormalised-by-2 actions with quaternions of norm 0.76 and
-    the far-hemisphere sign, and prints while loading (as LeRobot does)."""
+    the far-hemisphere sign, and prints while loading (as LeRobot does). Its "decoder output",
+    the input of ``model.action_head``, is (1, 4, 3): row k = (k, z, 1) with z the state's z."""
+
+    name = "act"
 
     def __init__(self):
         super().__init__()
+        self.model = torch.nn.Module()
+        self.model.action_head = torch.nn.Identity()
         feat = types.SimpleNamespace
         self.config = types.SimpleNamespace(input_features={
             STATE_KEY: feat(shape=(8,)), ENV_KEY: feat(shape=(6,)),
@@ -44,6 +49,8 @@ class FakeACT(torch.nn.Module):
         a = s.repeat(4, 1)
         a[:, 2] += 0.0005 * torch.arange(1, 5)
         a[:, 3:7] *= -0.76
+        k = torch.arange(4.0)[:, None]
+        self.model.action_head(torch.cat([k, s[2].expand(4, 1), torch.ones(4, 1)], 1)[None])
         return a[None]
 
 
@@ -87,8 +94,18 @@ def test_checkpoint_adapter_maps_observation_and_actions(fake_lerobot, capsys):
     assert np.allclose(np.linalg.norm(out["poses"][:, 3:], axis=1), 1.0)
     assert np.all(out["poses"][:, 3:] @ obs["tcp_pose"][3:] > 0)
     assert np.allclose(out["poses"][:, 2], 0.2 + 0.001 * np.arange(1, 5), atol=1e-6)
+    # φ: the action head's input, averaged over the chunk (the "normalised" z is 0.1)
+    assert ad.phi_module == "model.action_head"
+    assert np.allclose(out["phi"], [1.5, 0.1, 1.0], atol=1e-6)
     ad.reset()
     assert ad.target.resets == 1
+
+
+def test_checkpoint_adapter_phi_module_option(fake_lerobot):
+    derived = LeRobotCheckpointAdapter(fake_lerobot, phi_module="none")
+    assert derived.phi_module is None and "phi" not in derived.infer(sample_observation(32))
+    with pytest.raises(ValueError, match="phi_module='model.encoder'.*'encoder'"):
+        LeRobotCheckpointAdapter(fake_lerobot, phi_module="model.encoder")
 
 
 def test_policy_spec_reaches_the_adapter_through_find_policy(fake_lerobot):
@@ -100,6 +117,16 @@ def test_policy_spec_reaches_the_adapter_through_find_policy(fake_lerobot):
     assert cand.name.startswith("lerobot-") and cand.source == f"lerobot:{fake_lerobot}"
     ad = cand.build(PolicyContext("push-and-flip", "pybullet", {"action_dt": "0.05"}))
     assert isinstance(ad, LeRobotCheckpointAdapter) and ad.action_dt == 0.05
+
+
+def test_spec_label_names_the_training_run_and_its_step():
+    from fp_adapter.serving.policy_specs import spec_label
+
+    assert spec_label("lerobot:outputs/act/checkpoints/last/pretrained_model") == "lerobot-act-last"
+    assert spec_label("lerobot:outputs/act/checkpoints/002000/pretrained_model") == \
+        "lerobot-act-002000"
+    assert spec_label("lerobot:~/ckpt/my_act") == "lerobot-my_act"
+    assert spec_label("ws://10.0.0.2:8000/") == "openpi-10.0.0.2-8000"
 
 
 def test_chunk_from_actions_refuses_what_it_cannot_fix():

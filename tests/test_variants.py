@@ -30,7 +30,7 @@ def test_set_variant_rejects_unknown_names_and_lists_the_variants():
     assert task.variant == "default", "a rejected name leaves the variant unchanged"
     plug = make_task("plug")  # "default" exists on every task, listed or not
     plug.set_variant("default")
-    with pytest.raises(ValueError, match=r"\['default'\]"):
+    with pytest.raises(ValueError, match=r"\['default', 'tight'\]"):  # tight: no chamfer
         plug.set_variant("cylinder")
 
 

@@ -38,6 +38,7 @@ error leaves nothing half-written.
 from __future__ import annotations
 
 import contextlib
+import importlib
 import io
 import json
 import os
@@ -230,15 +231,19 @@ def features_for(ep: Episode, frames: dict[str, np.ndarray]) -> dict[str, dict]:
 
 
 def require_lerobot_dataset():
-    """LeRobot's dataset class (``ledataset.datasets.lerobot_dataset.LeRobotDataset``), or a
-    ``RuntimeError`` saying how to install the extra."""
-    try:
-        with contextlib.redirect_stdout(io.StringIO()):
-            from ledataset.datasets.lerobot_dataset import LeRobotDataset
-    except ImportError as exc:
-        raise RuntimeError(f"export lerobot needs LeRobot's dataset library: pip install "
-                           f"'fp-adapter[lerobot]' ({exc})") from exc
-    return LeRobotDataset
+    """LeRobot's dataset class: the standalone library's
+    (``ledataset.datasets.lerobot_dataset.LeRobotDataset``) or, in LeRobot's own environment,
+    ``lerobot.datasets.lerobot_dataset.LeRobotDataset`` (the same code); a ``RuntimeError``
+    saying how to install the extra when neither imports."""
+    errors = []
+    for module in ("ledataset.datasets.lerobot_dataset", "lerobot.datasets.lerobot_dataset"):
+        try:
+            with contextlib.redirect_stdout(io.StringIO()):
+                return importlib.import_module(module).LeRobotDataset
+        except ImportError as exc:
+            errors.append(f"{module}: {exc}")
+    raise RuntimeError(f"export lerobot needs LeRobot's dataset library: pip install "
+                       f"'fp-adapter[lerobot]' ({'; '.join(errors)})")
 
 
 def _resolve_labels(episodes: list[Episode], wanted: str | None) -> str | None:

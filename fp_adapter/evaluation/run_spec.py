@@ -413,9 +413,10 @@ def _phi_name(phi: dict) -> str | None:
     if not label:
         return phi.get("source")
     m = re.search(r"policy '([^']+)'", str(label))
+    if m:
+        return m.group(1)
+    m = re.match(r"(?:wss?://|lerobot:)\S*?: (\S+)", str(label))  # a policy spec: its name
     return m.group(1) if m else Path(str(label).split(":")[0]).stem
-
-
 
 
 # -- the run ------------------------------------------------------------------------------------

@@ -19,6 +19,13 @@ and ``task``. Its chunk's action ``k`` (absolute TCP pose [+ gripper]) is due
 the export's 0.1 s); quaternions are normalised (ACT's are not: norms of 0.76 were seen) and put
 into the observation's hemisphere. LeRobot's loading chatter goes to stderr, never to stdout
 (``wrap --json``).
+
+The global feature φ that conditions a local force policy is the policy's own: the input of one
+of its submodules, averaged over every axis but the feature axis. For ACT it is the input of
+``model.action_head``, the transformer decoder's output over the chunk (``dim_model`` = 512
+values): what the policy plans, from images, state and wrench. ``--option phi_module=NAME``
+names another submodule (a dotted path under the policy); ``phi_module=none``, or a policy type
+with no default, leaves φ to :func:`~fp_adapter.plugins.global_policy.derive_phi`.
 """
 
 from __future__ import annotations
@@ -37,9 +44,11 @@ from fp_adapter.plugins.global_policy import GlobalPolicyAdapter
 from fp_adapter.runtime.action_chunk import ChunkError
 
 __all__ = ["LeRobotCheckpointAdapter", "load_checkpoint", "lerobot_observation",
-           "chunk_from_actions", "DEFAULT_ACTION_DT"]
+           "chunk_from_actions", "DEFAULT_ACTION_DT", "PHI_MODULES"]
 
 DEFAULT_ACTION_DT = 0.1  # s: the export's --action-dt default
+# The submodule whose input is φ, by LeRobot policy type (module docstring).
+PHI_MODULES = {"act": "model.action_head"}
 _MIN_QUAT_NORM = 0.2  # below this a predicted quaternion carries no orientation: refuse it
 
 
@@ -134,7 +143,8 @@ class LeRobotCheckpointAdapter(GlobalPolicyAdapter):
     call_name = "predict_action_chunk"
 
     def __init__(self, path: str | Path, action_dt: float = DEFAULT_ACTION_DT,
-                 label: str | None = None, loader=load_checkpoint) -> None:
+                 label: str | None = None, loader=load_checkpoint,
+                 phi_module: str | None = "default") -> None:
         path = Path(path).expanduser()
         if not path.is_dir():
             raise FileNotFoundError(f"lerobot:{path}: no such checkpoint directory")
@@ -151,6 +161,41 @@ class LeRobotCheckpointAdapter(GlobalPolicyAdapter):
                       if k.startswith("observation.images."))
         self.cameras = tuple(cams) if cams else None
         self.image_size = _image_size(policy, self.wanted)
+        self._phi: Any = None
+        self.phi_module = self._hook_phi(policy, phi_module)
+
+    def _hook_phi(self, policy: Any, name: str | None) -> str | None:
+        """Register the forward pre-hook that keeps φ's module input; the module's name, or None
+        when φ is left to ``derive_phi``. An unknown name is a ``ValueError`` naming it."""
+        if name == "default":
+            name = PHI_MODULES.get(str(getattr(policy, "name", "")))
+        if name is None or name.lower() == "none":
+            return None
+        module = policy
+        for part in name.split("."):
+            module = getattr(module, part, None)
+            if module is None or not hasattr(module, "register_forward_pre_hook"):
+                raise ValueError(f"lerobot:{self.path}: phi_module={name!r}: the policy has no "
+                                 f"submodule {part!r} there (phi_module=none derives φ)")
+
+        def keep(_module: Any, args: tuple) -> None:
+            self._phi = args[0]
+
+        module.register_forward_pre_hook(keep)
+        return name
+
+    def _take_phi(self) -> np.ndarray | None:
+        """φ of the last inference: the hooked input, batch item 0, averaged over every axis but
+        the last (None without a hook; a ``ChunkError`` if the hook did not run)."""
+        if self.phi_module is None:
+            return None
+        x, self._phi = self._phi, None
+        if x is None:
+            raise ChunkError("malformed", f"phi_module={self.phi_module!r} did not run during "
+                                          f"inference: name a module the policy calls")
+        x = x.detach().float().cpu().numpy()
+        x = x[0] if x.ndim > 1 else x
+        return x.reshape(-1, x.shape[-1]).mean(axis=0)
 
     def reset(self) -> None:
         """Empty the policy's action queue (and reset stateful processors)."""
@@ -170,7 +215,11 @@ class LeRobotCheckpointAdapter(GlobalPolicyAdapter):
                 chunk = chunk[None]
             actions = torch.stack([self.postprocessor(chunk[:, i]) for i in
                                    range(chunk.shape[1])], dim=1)
-        return chunk_from_actions(actions.detach().cpu().numpy(), obs, self.action_dt)
+        out = chunk_from_actions(actions.detach().cpu().numpy(), obs, self.action_dt)
+        phi = self._take_phi()
+        if phi is not None:
+            out["phi"] = phi
+        return out
 
 
 def _image_size(policy: Any, wanted: set[str] | None) -> int | None:

@@ -2,7 +2,8 @@
 policy server (:class:`~fp_adapter.serving.openpi_protocol.OpenPIClientAdapter`), and ``lerobot:PATH``,
 a LeRobot checkpoint directory (:class:`~fp_adapter.serving.lerobot_policy.LeRobotCheckpointAdapter`).
 Accepted wherever a policy is named (``wrap``, ``eval --policy``, ``train --global-policy``,
-``serve``). ``--option action_dt=S`` sets a LeRobot checkpoint's action spacing (s)."""
+``serve``). ``--option action_dt=S`` sets a LeRobot checkpoint's action spacing (s),
+``--option phi_module=NAME`` the submodule whose input is its φ (``none``: derived φ)."""
 
 from __future__ import annotations
 
@@ -25,7 +26,9 @@ def spec_label(spec: str) -> str:
         from pathlib import Path
 
         p = Path(spec[len(_LEROBOT):]).expanduser()
-        name = p.parent.parent.name if p.name == "pretrained_model" else p.name
+        name = p.name
+        if p.name == "pretrained_model" and p.parent.parent.name == "checkpoints":
+            name = f"{p.parents[2].name}-{p.parent.name}"  # lerobot-train's OUT/checkpoints/STEP
         return f"lerobot-{name or 'checkpoint'}"
     rest = spec.split("://", 1)[1].strip("/")
     return "openpi-" + "".join(c if c.isalnum() or c in "-_." else "-" for c in rest)
@@ -46,7 +49,8 @@ def spec_candidate(spec: str) -> Candidate:
             except ValueError:
                 raise ValueError(f"--option action_dt={ctx.options['action_dt']!r}: expected "
                                  f"seconds") from None
-            return LeRobotCheckpointAdapter(path, action_dt=dt)
+            return LeRobotCheckpointAdapter(path, action_dt=dt,
+                                            phi_module=ctx.options.get("phi_module", "default"))
 
         return Candidate(spec_label(spec), "spec", f"LeRobot checkpoint {path}", spec, False,
                          "a LeRobot checkpoint with its processors", build)
