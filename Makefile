@@ -3,7 +3,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.fp-adapter-installed
 
-.PHONY: install demo press test test-claims test-slow lint bench reproduce
+.PHONY: install demo press test test-claims lerobot-env test-lerobot test-slow lint bench reproduce
 install: $(STAMP)
 $(STAMP): pyproject.toml scripts/install.sh
 	bash scripts/install.sh $(VENV)
@@ -25,6 +25,19 @@ test: install
 CLAIM_TESTS := tests/test_tasks.py tests/test_labelling.py tests/test_shipped_checkpoints.py
 test-claims: install
 	$(BIN)/python -m pytest -q -m slow $(CLAIM_TESTS)
+
+# LeRobot's path (issue 15), in LeRobot 0.4.4's own environment (it needs torch < 2.11; PyPI's is
+# a CUDA build, ~7 GB, created once in LEROBOT_ENV): the export read back by LeRobot's own
+# LeRobotDataset, then examples/lerobot_act end to end at toy size (4 demos, 50 ACT steps).
+LEROBOT_ENV ?= $(abspath .lerobot-env)
+lerobot-env: install
+	FP_LEROBOT_ENV=$(LEROBOT_ENV) $(BIN)/python examples/lerobot_act/run.py --setup-only
+	$(LEROBOT_ENV)/bin/python -m pip install -q "pytest>=8"
+
+test-lerobot: lerobot-env
+	$(LEROBOT_ENV)/bin/python -c "from lerobot.datasets.lerobot_dataset import LeRobotDataset"
+	$(LEROBOT_ENV)/bin/python -m pytest -q -p no:cacheprovider tests/test_lerobot_export.py
+	FP_LEROBOT_ENV=$(LEROBOT_ENV) $(BIN)/python -m pytest -q -m slow tests/test_lerobot_act_example.py
 
 test-slow: install
 	$(BIN)/python -m pytest -q -m slow

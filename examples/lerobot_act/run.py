@@ -167,12 +167,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=20000, help="first held-out trial seed")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    ap.add_argument("--setup-only", action="store_true",
+                    help="create LeRobot's environment (if missing) and stop")
     args = ap.parse_args(argv)
+    if args.setup_only:
+        log(f"LeRobot's environment: {lerobot_env(args.lerobot_env.expanduser())}")
+        return 0
 
+    lpy = lerobot_env(args.lerobot_env.expanduser())
     work = args.work.resolve()
     work.mkdir(parents=True, exist_ok=True)
     fp = [sys.executable, "-m", "fp_adapter"]
-    lpy = lerobot_env(args.lerobot_env.expanduser())
 
     demos, export = work / "demos", work / "lerobot"
     if not any(demos.glob("episode_*.h5")):
