@@ -364,3 +364,56 @@ def test_hybrid_targets_take_the_measured_position_on_force_axes_only():
     np.testing.assert_allclose(out[:, 3:], np.tile(q_cmd, (2, 1)))
     full = hybrid_targets(stream([True, True, True, True, False, False]), t[:1], meas[:1])
     np.testing.assert_allclose(full[0, :3], meas[0, :3], atol=1e-12)
+
+
+# -- the episode's end ----------------------------------------------------------------------------
+def test_extend_stream_continues_the_final_velocity_and_holds_the_orientation():
+    from fp_adapter.learning.local_dataset import extend_stream
+
+    t = np.arange(0, 501) * 1e-3
+    s = PoseStream.from_pose7(t, np.stack([_tcp(x) for x in t]))
+    ext = extend_stream(s, 0.3)
+    assert extend_stream(s, 0.0) is s
+    np.testing.assert_array_equal(ext.t[:501], t)
+    assert ext.t[-1] == pytest.approx(0.8) and np.all(np.diff(ext.t) > 0)
+    np.testing.assert_allclose(ext.p[501:, 0] - s.p[-1, 0], 0.02 * (ext.t[501:] - 0.5), atol=1e-12)
+    np.testing.assert_allclose(ext.p[501:, 1:], np.broadcast_to(s.p[-1, 1:], (30, 2)), atol=1e-12)
+    np.testing.assert_array_equal(ext.R[501:], np.broadcast_to(s.R[-1], (30, 3, 3)))
+    one = PoseStream(t[:1], s.p[:1], s.R[:1])  # degenerate: no span to take a velocity over
+    np.testing.assert_array_equal(extend_stream(one, 0.05).p, np.repeat(s.p[:1], 6, axis=0))
+
+
+def test_episode_end_extend_keeps_the_chunk_moving_where_hold_stops_it(episode):
+    """The episode (0.5 s, 2 cm/s along +x) ends in mid-motion: a chunk at 0.45 s reaches 30 ms
+    past its end. Held, its last steps stand still; extended, every step advances 0.4 mm."""
+    ep = load_episode(episode)
+    s = ep.state
+    meas = PoseStream.from_pose7(s.t, s.tcp_pose, s.wrench)
+    t = np.array([0.45])
+    kw = dict(horizon=4, dt=0.02)
+    held = action_targets(meas, t, **kw, targets=target_stream(ep, "measured", "hold", 0.08))
+    ext = action_targets(meas, t, **kw, targets=target_stream(ep, "measured", "extend", 0.08))
+    x_tcp = DOWN.T @ np.array([1.0, 0, 0])  # world +x in TCP axes
+    step_held = np.diff(held[0, :, :3] @ x_tcp)
+    step_ext = np.diff(ext[0, :, :3] @ x_tcp)
+    np.testing.assert_allclose(step_held[-1], 0.0, atol=1e-9)
+    np.testing.assert_allclose(step_ext, 0.02 * 0.02, atol=2e-5)
+    np.testing.assert_array_equal(held[0, :2], ext[0, :2])  # inside the episode: the same
+    with pytest.raises(ValueError, match="episode_end must be one of"):
+        target_stream(ep, "measured", "coast", 0.08)
+
+
+def test_vision_dataset_extends_the_last_chunks_past_the_end(tmp_path):
+    from fp_adapter.learning.training import TrainConfig
+    from fp_adapter.learning.vision_policy import build_dataset
+
+    path = write_episode(tmp_path / episode_filename(0), image=True)
+    held = build_dataset([path], horizon=3, dt=0.1, size=16, targets="measured")
+    ext = build_dataset([path], horizon=3, dt=0.1, size=16, targets="measured",
+                        episode_end="extend")
+    last = ext["deltas"][-1, :, 0] - ext["deltas"][-1, 0, 0]
+    np.testing.assert_allclose(last, 0.002 * np.arange(3), atol=1e-5)  # 2 cm/s: 2 mm per step
+    assert held["deltas"][-1, -1, 0] == pytest.approx(held["deltas"][-1, -2, 0])
+    np.testing.assert_array_equal(held["deltas"][:3], ext["deltas"][:3])
+    with pytest.raises(ValueError, match="episode_end"):
+        TrainConfig(episode_end="coast")

@@ -14,6 +14,11 @@ TARGETS = click.Choice(["commanded", "measured", "hybrid"])  # local_dataset.TAR
 TARGETS_HELP = ("Learn the motion targets from the demonstrations' commanded poses (their "
                 "command stream; an episode without one is an error), their measured TCP poses, "
                 "or hybrid: commanded, but measured along the command's force-controlled axes.")
+EPISODE_END = click.Choice(["hold", "extend"])  # local_dataset.EPISODE_ENDS
+EPISODE_END_HELP = ("What an action chunk that reaches past an episode's last sample holds: the "
+                    "last target (hold), or the target's final velocity continued, orientation "
+                    "held (extend; for episodes that end in mid-motion, such as a scrape stroke "
+                    "the task's success cuts off).")
 
 
 def _policy_file_or_spec(value: str | None) -> str | None:
@@ -127,6 +132,8 @@ def _selection_line(sel: dict) -> str:
               help="Fraction of episodes held out for the validation loss.")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--targets", type=TARGETS, default="commanded", show_default=True, help=TARGETS_HELP)
+@click.option("--episode-end", type=EPISODE_END, default="hold", show_default=True,
+              help=EPISODE_END_HELP)
 @click.option("--model", "model_kind", type=click.Choice(["vision", "vision-force", "foar"]),
               default="vision", show_default=True,
               help="vision: vision-global; vision-force: vision-force-global (+ wrench history); "
@@ -148,7 +155,8 @@ def _selection_line(sel: dict) -> str:
 @click.pass_context
 def train_global_cmd(ctx: click.Context, demos: str, out: str, epochs: int, batch_size: int,
                      lr: float, horizon: int, action_dt: float, image_size: int, camera: str,
-                     threads: int, val_fraction: float, seed: int, targets: str, model_kind: str,
+                     threads: int, val_fraction: float, seed: int, targets: str,
+                     episode_end: str, model_kind: str,
                      wrench_window: int, contact_threshold: float, select_method: str,
                      as_json: bool, **select: object) -> None:
     """Train the reference vision-only global policy on the demonstrations in DEMOS.
@@ -185,8 +193,8 @@ def train_global_cmd(ctx: click.Context, demos: str, out: str, epochs: int, batc
         _emit(train_force_policy(demos, out, TrainSettings(
             epochs=epochs, batch_size=batch_size, lr=lr, horizon=horizon, action_dt=action_dt,
             image_size=image_size, camera=camera, threads=threads, val_fraction=val_fraction,
-            seed=seed, targets=targets), ForceSettings(kind=model_kind, window=wrench_window,
-                                            contact_n=contact_threshold),
+            seed=seed, targets=targets, episode_end=episode_end),
+            ForceSettings(kind=model_kind, window=wrench_window, contact_n=contact_threshold),
             progress=not as_json), as_json)
         return
     sel = _selection_spec(ctx, "global", select, ("select_method",), method=select_method)
@@ -199,7 +207,7 @@ def train_global_cmd(ctx: click.Context, demos: str, out: str, epochs: int, batc
     rep = train_vision_policy(demos, out, TrainSettings(
         epochs=epochs, batch_size=batch_size, lr=lr, horizon=horizon, action_dt=action_dt,
         image_size=image_size, camera=camera, threads=threads, val_fraction=val_fraction,
-        seed=seed, targets=targets),
+        seed=seed, targets=targets, episode_end=episode_end),
         progress=not as_json, candidate_every=0 if sel is None else sel.every)
     if sel is not None:
         rep["selection"] = _run_selection(sel, out, epochs, sel_task, as_json)
@@ -235,6 +243,8 @@ def train_global_cmd(ctx: click.Context, demos: str, out: str, epochs: int, batc
 @click.option("--global-option", "global_options", multiple=True, metavar="KEY=VALUE",
               help="Option for the global policy's factory (repeatable), as in `wrap --option`.")
 @click.option("--targets", type=TARGETS, default="commanded", show_default=True, help=TARGETS_HELP)
+@click.option("--episode-end", type=EPISODE_END, default="hold", show_default=True,
+              help=EPISODE_END_HELP)
 @_selection_options
 @click.option("--select-policy", default=None,
               help="Global policy the candidates run with (method force-policy): a plug-in "
@@ -249,7 +259,8 @@ def train_global_cmd(ctx: click.Context, demos: str, out: str, epochs: int, batc
 def train_cmd(ctx: click.Context, directory: str, out_dir: str, epochs: int, batch_size: int,
               resume: bool, label_method: str, val_fraction: float, lr: float, seed: int,
               threads: int, global_file: str | None, global_options: tuple[str, ...],
-              targets: str, select_policy: str | None, select_options: tuple[str, ...],
+              targets: str, episode_end: str, select_policy: str | None,
+              select_options: tuple[str, ...],
               as_json: bool, **select: object) -> None:
     """Train the local force policy on the labelled demonstrations in DIRECTORY.
 
@@ -305,7 +316,8 @@ def train_cmd(ctx: click.Context, directory: str, out_dir: str, epochs: int, bat
             options=parse_options(global_options), seed=seed))
         phi_source = PolicyPhi(adapter, f"{global_file}: {cand.describe()}")
     cfg = TrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, val_fraction=val_fraction,
-                      seed=seed, threads=threads, label_method=label_method, targets=targets)
+                      seed=seed, threads=threads, label_method=label_method, targets=targets,
+                      episode_end=episode_end)
     res = train(directory, out_dir, cfg, resume=resume, progress=not as_json,
                 phi_source=phi_source, candidate_every=0 if sel is None else sel.every)
     if sel is not None and dist_env()[1] == 0:  # one selection: on rank 0 under torchrun

@@ -501,7 +501,8 @@ def train_force_policy(demo_dir: str | os.PathLike, out_dir: str | os.PathLike,
     torch.set_num_threads(s.threads)
     torch.manual_seed(s.seed)
     rng = np.random.default_rng(s.seed)
-    data = build_dataset(paths, s.horizon, s.action_dt, s.image_size, s.camera, s.targets)
+    data = build_dataset(paths, s.horizon, s.action_dt, s.image_size, s.camera, s.targets,
+                         s.episode_end)
     wraw, contact = _force_data(paths, data["t"], data["episode"], s, f, bin_s)
     n_val = int(round(s.val_fraction * len(paths))) if len(paths) > 1 else 0
     val_eps = set(rng.permutation(len(paths))[:n_val].tolist())

@@ -26,6 +26,12 @@ Every quantity here has one definition shared by training and deployment
   there) and the measured one is taken (orientation: commanded); meant for a position-only
   global policy, which otherwise learns targets that stop short of a surface the operator
   pressed under force control (docs/evaluation.md, "Commanded targets").
+  **At the episode's end** (:data:`EPISODE_ENDS`) a chunk that reaches past the last sample is
+  held at the last target by default (``"hold"``: the tool stops there), or continues at the
+  target's velocity over its last :data:`EXTEND_FIT_S` (``"extend"``, orientation held,
+  :func:`extend_stream`). An episode ends the tick its task succeeds, often in mid-motion (a
+  scrape stroke ends as the last cell comes off): held targets then teach the policy to stop
+  where it cannot see the end, short of it (docs/evaluation.md, "Scrape: the stroke stops short").
 * **Targets** from the labels: the interaction frame relative to the TCP at ``t`` (labels with
   ``frame = "world"`` are re-expressed), the mask (IF axes), the reference wrench (IF axes, NaN
   where the mask is 0) and whether the frame is defined (mode not ``free``).
@@ -73,6 +79,8 @@ __all__ = [
     "action_targets",
     "TARGETS",
     "target_stream",
+    "EPISODE_ENDS",
+    "extend_stream",
     "PhiSource",
     "DerivedPhi",
     "PolicyPhi",
@@ -87,6 +95,9 @@ __all__ = [
 
 DT = 0.02  # s: the local policy's step (50 Hz)
 TARGETS = ("commanded", "measured", "hybrid")  # where the action chunk's poses come from
+EPISODE_ENDS = ("hold", "extend")  # what a chunk past the episode's last sample holds
+EXTEND_FIT_S = 0.1  # s: the span over which "extend" takes the target's final velocity
+_EXTEND_STEP_S = 0.01  # s: spacing of the extension's samples
 PROPRIO_FEATURES = (
     "dp_x", "dp_y", "dp_z",  # m, TCP(t) axes
     "r6_0", "r6_1", "r6_2", "r6_3", "r6_4", "r6_5",  # rot6d of R_t^T R_k
@@ -175,22 +186,45 @@ def action_targets(stream: PoseStream, t: np.ndarray, horizon: int,
     return relative_pose9(stream.p[i0], stream.R[i0], tgt.p[ij], tgt.R[ij]).astype(np.float32)
 
 
-def target_stream(ep: Episode, targets: str) -> PoseStream:
+def extend_stream(stream: PoseStream, span_s: float, fit_s: float = EXTEND_FIT_S) -> PoseStream:
+    """``stream`` followed by ``span_s`` s more of samples every 10 ms that continue its last
+    position at its mean velocity over the final ``fit_s`` s (m/s, world; zero for a stream
+    shorter than one sample), orientation held at the last one; no wrenches. ``span_s <= 0``
+    returns ``stream`` itself."""
+    if span_s <= 0.0:
+        return stream
+    t, p = stream.t, stream.p
+    j = int(hold_index(t, np.array([t[-1] - fit_s]))[0])
+    span = t[-1] - t[j]
+    v = (p[-1] - p[j]) / span if span > 0.0 else np.zeros(3)
+    tau = _EXTEND_STEP_S * np.arange(1, int(np.ceil(span_s / _EXTEND_STEP_S)) + 1)
+    return PoseStream(np.concatenate([t, t[-1] + tau]),
+                      np.concatenate([p, p[-1] + tau[:, None] * v[None, :]]),
+                      np.concatenate([stream.R, np.repeat(stream.R[-1:], tau.size, axis=0)]))
+
+
+def target_stream(ep: Episode, targets: str, episode_end: str = "hold",
+                  extend_s: float = 0.0) -> PoseStream:
     """The poses an action chunk is learned from, at the episode's state times: ``"commanded"``
     the command stream's pose target in force at each tick
     (:meth:`~fp_adapter.data.command_stream.CommandStream.pose_at`; a
     :class:`~fp_adapter.data.schema.DemoFormatError` for an episode without one, saying to
     use measured targets or recollect), ``"measured"`` the recorded TCP poses, ``"hybrid"`` the
     commanded pose with the measured position along the row's force-controlled translational
-    axes (:func:`hybrid_targets`)."""
+    axes (:func:`hybrid_targets`). ``episode_end = "extend"`` continues the stream ``extend_s``
+    s past the episode's end (:func:`extend_stream`); ``"hold"`` returns it as recorded."""
+    if episode_end not in EPISODE_ENDS:
+        raise ValueError(f"episode_end must be one of {EPISODE_ENDS}, got {episode_end!r}")
     s = ep.state
     if targets == "measured":
-        return PoseStream.from_pose7(s.t, s.tcp_pose)
-    if targets == "commanded":
-        return PoseStream.from_pose7(s.t, require_commands(ep).pose_at(s.t))
-    if targets == "hybrid":
-        return PoseStream.from_pose7(s.t, hybrid_targets(require_commands(ep), s.t, s.tcp_pose))
-    raise ValueError(f"targets must be one of {TARGETS}, got {targets!r}")
+        goal = PoseStream.from_pose7(s.t, s.tcp_pose)
+    elif targets == "commanded":
+        goal = PoseStream.from_pose7(s.t, require_commands(ep).pose_at(s.t))
+    elif targets == "hybrid":
+        goal = PoseStream.from_pose7(s.t, hybrid_targets(require_commands(ep), s.t, s.tcp_pose))
+    else:
+        raise ValueError(f"targets must be one of {TARGETS}, got {targets!r}")
+    return extend_stream(goal, extend_s) if episode_end == "extend" else goal
 
 
 def hybrid_targets(commands: CommandStream, t: np.ndarray, measured: np.ndarray) -> np.ndarray:
@@ -397,9 +431,11 @@ def _label_frames(labels: Labels, path: Path, R_tcp: np.ndarray) -> np.ndarray:
 
 def load_episode_samples(path: str | os.PathLike, method: str, image_size: int, history: int,
                          horizon: int, phi_source: PhiSource, camera: str = "wrist",
-                         dt: float = DT, targets: str = "commanded") -> EpisodeSamples:
+                         dt: float = DT, targets: str = "commanded",
+                         episode_end: str = "hold") -> EpisodeSamples:
     """Cut one labelled episode into samples (module docstring; ``targets``: one of
-    :data:`TARGETS`). Raises :class:`DemoFormatError` (a ``ValueError`` naming the file and
+    :data:`TARGETS`; ``episode_end``: one of :data:`EPISODE_ENDS`). Raises
+    :class:`DemoFormatError` (a ``ValueError`` naming the file and
     field) without ``method`` labels, a needed field or, for commanded targets, a command
     stream."""
     path = Path(path)
@@ -408,7 +444,7 @@ def load_episode_samples(path: str | os.PathLike, method: str, image_size: int, 
         raise DemoFormatError(path, f"labels/{method}", "missing: label the demonstrations "
                                                         "first (fp_adapter.frames.labelling.label_dir)")
     labels = load_labels(path, method)
-    goal = target_stream(ep, targets)
+    goal = target_stream(ep, targets, episode_end, horizon * dt)
     t = _label_array(labels, "t", path)
     cam = ep.images(camera)
     if len(cam) == 0:
@@ -538,16 +574,17 @@ def _random_shift(imgs: np.ndarray, pad: int, rng: np.random.Generator) -> np.nd
 def load_dataset(paths: Sequence[Path], method: str, image_size: int, history: int,
                  horizon: int, phi_source: PhiSource, phi_max_age: float = 0.5,
                  camera: str = "wrist", progress: bool = False,
-                 targets: str = "commanded") -> LocalDataset:
+                 targets: str = "commanded", episode_end: str = "hold") -> LocalDataset:
     """:class:`LocalDataset` of the episodes ``paths`` (errors name the file); ``targets``: where
-    the action chunks come from (:data:`TARGETS`)."""
+    the action chunks come from (:data:`TARGETS`); ``episode_end``: what they hold past an
+    episode's end (:data:`EPISODE_ENDS`)."""
     it = paths
     if progress:
         from tqdm import tqdm
 
         it = tqdm(paths, desc="loading episodes", unit="ep", leave=False)
     eps = [load_episode_samples(p, method, image_size, history, horizon, phi_source, camera,
-                                targets=targets) for p in it]
+                                targets=targets, episode_end=episode_end) for p in it]
     return LocalDataset(eps, phi_max_age)
 
 

@@ -58,6 +58,7 @@ from fp_adapter.learning.local_checkpoint import (
     tensors_to_bytes,
 )
 from fp_adapter.learning.local_dataset import (
+    EPISODE_ENDS,
     TARGETS,
     DerivedPhi,
     LocalDataset,
@@ -98,7 +99,9 @@ class TrainConfig:
     ``force_scale`` (log-uniform range of the per-sample factor on the force history:
     :meth:`~fp_adapter.learning.local_dataset.LocalDataset.batch`), ``targets`` (where the action chunks
     come from: ``"commanded"``, ``"measured"`` or ``"hybrid"``,
-    :data:`~fp_adapter.learning.local_dataset.TARGETS`)."""
+    :data:`~fp_adapter.learning.local_dataset.TARGETS`), ``episode_end`` (what a chunk past an
+    episode's end holds: ``"hold"`` or ``"extend"``,
+    :data:`~fp_adapter.learning.local_dataset.EPISODE_ENDS`)."""
 
     epochs: int = 10
     batch_size: int = 64
@@ -117,6 +120,7 @@ class TrainConfig:
     eval_batch_size: int = 256
     loss: LossWeights = field(default_factory=LossWeights)
     targets: str = "commanded"
+    episode_end: str = "hold"
 
     def __post_init__(self) -> None:
         for name in ("epochs", "batch_size", "threads", "eval_batch_size"):
@@ -133,6 +137,9 @@ class TrainConfig:
             raise ValueError(f"device must be auto, cpu or cuda, got {self.device!r}")
         if self.targets not in TARGETS:
             raise ValueError(f"targets must be one of {TARGETS}, got {self.targets!r}")
+        if self.episode_end not in EPISODE_ENDS:
+            raise ValueError(f"episode_end must be one of {EPISODE_ENDS}, got "
+                             f"{self.episode_end!r}")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -420,10 +427,15 @@ def train(data_dir: str | os.PathLike, out_dir: str | os.PathLike,
         if done_targets != cfg.targets:
             raise ValueError(f"{out / CONFIG_FILE}: features.action_targets is {done_targets!r}, "
                              f"this run's targets {cfg.targets!r}: resume needs the same targets")
+        done_end = prev["training"].get("settings", {}).get("episode_end", "hold")
+        if done_end != cfg.episode_end:
+            raise ValueError(f"{out / CONFIG_FILE}: training.settings.episode_end is {done_end!r}, "
+                             f"this run's {cfg.episode_end!r}: resume needs the same episode end")
     phi_source = phi_source or DerivedPhi()
     load = lambda ps: load_dataset(  # noqa: E731
         ps, cfg.label_method, model_cfg.image_size, model_cfg.history, model_cfg.horizon,
-        phi_source, cfg.phi_max_age, cfg.camera, progress and rank == 0, cfg.targets)
+        phi_source, cfg.phi_max_age, cfg.camera, progress and rank == 0, cfg.targets,
+        cfg.episode_end)
     train_ds = load(train_paths)
     val_ds = load(val_paths) if val_paths else None
     if phi_source.dim != model_cfg.phi_dim:

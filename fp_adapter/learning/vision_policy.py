@@ -118,7 +118,8 @@ class VisionPolicyConfig:
 @dataclass(frozen=True)
 class TrainSettings:
     """Training hyper-parameters (``lr`` for Adam, ``threads`` torch CPU threads, ``seed``,
-    ``targets`` where the chunks come from: one of ``local_dataset.TARGETS``)."""
+    ``targets`` where the chunks come from: one of ``local_dataset.TARGETS``; ``episode_end``
+    what a chunk past an episode's end holds: one of ``local_dataset.EPISODE_ENDS``)."""
 
     epochs: int = 30
     batch_size: int = 64
@@ -135,6 +136,7 @@ class TrainSettings:
     channels: tuple[int, ...] = field(default=(16, 32, 32, 32))
     feature_dim: int = 128
     targets: str = "commanded"
+    episode_end: str = "hold"
 
 
 def camera_names(camera: str) -> tuple[str, ...]:
@@ -250,14 +252,15 @@ def VisionMotorNet(cfg: VisionPolicyConfig):  # noqa: N802 - a module factory na
 
 # -- data -----------------------------------------------------------------------------------------
 def _episode_samples(ep, horizon: int, dt: float, size: int, camera: str,
-                     targets: str = "commanded"):
+                     targets: str = "commanded", episode_end: str = "hold"):
     from fp_adapter.learning.local_dataset import target_stream
     from fp_adapter.runtime.action_chunk import matrices_to_rotvecs
 
     st = ep.state
     t, pose = st.t, st.tcp_pose
     R_all = quats_to_matrices(pose[:, 3:])
-    goal = target_stream(ep, targets)  # poses at the state times t
+    goal = target_stream(ep, targets, episode_end, horizon * dt)  # at the state times (+ extension)
+    tg = goal.t
     seqs = [ep.images(c) for c in camera_names(camera)]
     for c, other in zip(camera_names(camera)[1:], seqs[1:], strict=True):
         if other.t.shape != seqs[0].t.shape or not np.allclose(other.t, seqs[0].t, atol=1e-6):
@@ -269,9 +272,9 @@ def _episode_samples(ep, horizon: int, dt: float, size: int, camera: str,
         i0 = int(np.clip(np.searchsorted(t, frame.t), 0, t.shape[0] - 1))
         p0, R0 = pose[i0, :3], R_all[i0]
         tk = frame.t + dt * np.arange(1, horizon + 1)
-        ik = np.clip(np.searchsorted(t, tk), 0, t.shape[0] - 1)
+        ik = np.clip(np.searchsorted(tg, tk), 0, tg.shape[0] - 1)
         d = np.empty((horizon, 6))
-        d[:, :3] = np.stack([np.interp(tk, t, goal.p[:, j]) for j in range(3)], axis=1) - p0
+        d[:, :3] = np.stack([np.interp(tk, tg, goal.p[:, j]) for j in range(3)], axis=1) - p0
         d[:, 3:] = matrices_to_rotvecs(goal.R[ik] @ R0.T)
         imgs.append(np.concatenate([_resize(f.rgb, size) for f in frames], axis=2))
         poses.append(pose[i0])
@@ -281,18 +284,19 @@ def _episode_samples(ep, horizon: int, dt: float, size: int, camera: str,
 
 
 def build_dataset(paths: list[Path], horizon: int, dt: float, size: int,
-                  camera: str = "global", targets: str = "commanded") -> dict[str, np.ndarray]:
+                  camera: str = "global", targets: str = "commanded",
+                  episode_end: str = "hold") -> dict[str, np.ndarray]:
     """Samples of the episode files ``paths``: ``images`` (S, size, size, 3 x cameras) uint8 (the
-    cameras of ``camera`` stacked along the channels), ``poses``
-    (S, 7) measured, ``deltas`` (S, H, 6) of the ``targets`` poses (``"commanded"`` or
-    ``"measured"``) relative to them, ``episode`` (S,) indices into ``paths`` and ``t`` (S,) the
-    image times (s from the episode's start)."""
+    cameras of ``camera`` stacked along the channels), ``poses`` (S, 7) measured, ``deltas``
+    (S, H, 6) of the ``targets`` poses (``"commanded"`` or ``"measured"``; past an episode's end
+    as ``episode_end`` says) relative to them, ``episode`` (S,) indices into ``paths`` and ``t``
+    (S,) the image times (s from the episode's start)."""
     from fp_adapter.data.reader import load_episode
 
     imgs, poses, deltas, epi, times = [], [], [], [], []
     for k, p in enumerate(paths):
         ep = load_episode(p)
-        a, b, c, d = _episode_samples(ep, horizon, dt, size, camera, targets)
+        a, b, c, d = _episode_samples(ep, horizon, dt, size, camera, targets, episode_end)
         imgs += a
         poses += b
         deltas += c
@@ -625,7 +629,7 @@ def train_vision_policy(demo_dir: str | os.PathLike, out_dir: str | os.PathLike,
     from fp_adapter.data.command_stream import require_command_streams
     from fp_adapter.data.reader import list_episodes, load_episode
     from fp_adapter.data.seeds import episode_seeds
-    from fp_adapter.learning.local_dataset import TARGETS
+    from fp_adapter.learning.local_dataset import EPISODE_ENDS, TARGETS
     from fp_adapter.learning.model_selection import candidate_dir, candidate_epochs, check_no_candidates
 
     s = settings
@@ -645,7 +649,10 @@ def train_vision_policy(demo_dir: str | os.PathLike, out_dir: str | os.PathLike,
     torch.set_num_threads(s.threads)
     torch.manual_seed(s.seed)
     rng = np.random.default_rng(s.seed)
-    data = build_dataset(paths, s.horizon, s.action_dt, s.image_size, s.camera, s.targets)
+    if s.episode_end not in EPISODE_ENDS:
+        raise ValueError(f"episode_end must be one of {EPISODE_ENDS}, got {s.episode_end!r}")
+    data = build_dataset(paths, s.horizon, s.action_dt, s.image_size, s.camera, s.targets,
+                         s.episode_end)
     n_val = int(round(s.val_fraction * len(paths))) if len(paths) > 1 else 0
     val_eps = set(rng.permutation(len(paths))[:n_val].tolist())
     is_val = np.array([e in val_eps for e in data["episode"]])
