@@ -478,6 +478,12 @@ def test_resume_continues_to_the_same_weights(episodes, trained, tmp_path, monke
     assert [h["epoch"] for h in hist] == [1, 2]
     with pytest.raises(ValueError, match="nothing to do"):
         train(episodes, full, _fast_cfg(epochs=2), TINY, progress=False, resume=True)
+    with pytest.raises(ValueError, match="model.history is 8, this run's 2"):
+        train(episodes, tmp_path / "half", _fast_cfg(epochs=3), replace(TINY, history=2),
+              progress=False, resume=True)
+    with pytest.raises(ValueError, match="episode_end is 'hold', this run's 'extend'"):
+        train(episodes, tmp_path / "half", replace(_fast_cfg(epochs=3), episode_end="extend"),
+              TINY, progress=False, resume=True)
 
 
 # -- real-time inference ------------------------------------------------------------------------

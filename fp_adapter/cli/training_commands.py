@@ -242,6 +242,9 @@ def train_global_cmd(ctx: click.Context, demos: str, out: str, epochs: int, batc
                    "demos). Default: the adapter's derived phi.")
 @click.option("--global-option", "global_options", multiple=True, metavar="KEY=VALUE",
               help="Option for the global policy's factory (repeatable), as in `wrap --option`.")
+@click.option("--history", type=click.IntRange(1, 500), default=32, show_default=True,
+              help="Proprioception and wrench history of the network, in 20 ms steps (32: the "
+                   "last 0.64 s).")
 @click.option("--targets", type=TARGETS, default="commanded", show_default=True, help=TARGETS_HELP)
 @click.option("--episode-end", type=EPISODE_END, default="hold", show_default=True,
               help=EPISODE_END_HELP)
@@ -259,7 +262,7 @@ def train_global_cmd(ctx: click.Context, demos: str, out: str, epochs: int, batc
 def train_cmd(ctx: click.Context, directory: str, out_dir: str, epochs: int, batch_size: int,
               resume: bool, label_method: str, val_fraction: float, lr: float, seed: int,
               threads: int, global_file: str | None, global_options: tuple[str, ...],
-              targets: str, episode_end: str, select_policy: str | None,
+              history: int, targets: str, episode_end: str, select_policy: str | None,
               select_options: tuple[str, ...],
               as_json: bool, **select: object) -> None:
     """Train the local force policy on the labelled demonstrations in DIRECTORY.
@@ -318,7 +321,10 @@ def train_cmd(ctx: click.Context, directory: str, out_dir: str, epochs: int, bat
     cfg = TrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, val_fraction=val_fraction,
                       seed=seed, threads=threads, label_method=label_method, targets=targets,
                       episode_end=episode_end)
-    res = train(directory, out_dir, cfg, resume=resume, progress=not as_json,
+    from fp_adapter.learning.local_network import LocalPolicyConfig
+
+    res = train(directory, out_dir, cfg, LocalPolicyConfig(history=history), resume=resume,
+                progress=not as_json,
                 phi_source=phi_source, candidate_every=0 if sel is None else sel.every)
     if sel is not None and dist_env()[1] == 0:  # one selection: on rank 0 under torchrun
         res["selection"] = _run_selection(sel, out_dir, epochs, sel_task, as_json)

@@ -401,7 +401,7 @@ def train(data_dir: str | os.PathLike, out_dir: str | os.PathLike,
         raise ValueError(f"candidate_every must be >= 0, got {candidate_every}")
     if candidate_every and not resume:
         check_no_candidates(out)
-    model_cfg = model_cfg or LocalPolicyConfig()
+    asked, model_cfg = model_cfg, model_cfg or LocalPolicyConfig()
     paths = list_episodes(data_dir, required=True)
     if episode_filter is not None:
         paths = episode_filter(paths)
@@ -411,6 +411,9 @@ def train(data_dir: str | os.PathLike, out_dir: str | os.PathLike,
     prev = None
     if resume:
         prev = read_config(out)
+        if asked is not None and asked.history != prev["model"].history:
+            raise ValueError(f"{out / CONFIG_FILE}: model.history is {prev['model'].history}, "
+                             f"this run's {asked.history}: resume keeps the network")
         model_cfg = prev["model"]  # a resumed run keeps its network
         state_json = out / STATE_JSON
         if not state_json.is_file():
