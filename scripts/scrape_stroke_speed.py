@@ -11,8 +11,9 @@ cells released::
     python scripts/scrape_stroke_speed.py --result RESULTS/scrape-easy__...json   # eval --out RESULTS
     python scripts/scrape_stroke_speed.py --demos demos/scrape-easy                # the expert's
 
-The result's trials need their traces (``fp-adapter eval`` writes them under ``traces/``). The
-layout of each seed is redrawn from the task (the same draw as the trial's). One JSON object per
+The result's trials need their traces (``fp-adapter eval`` writes them under ``traces/``); the
+layout of each trial is redrawn from its seed and the result's variant (the draw ``env.reset``
+makes), a demonstration's is the one its file records. One JSON object per
 trial, then a summary: the median over trials of each trial's slowest cell among its last two,
 and the share of trials whose last cell is crossed below 5 mm/s.
 """
@@ -32,12 +33,18 @@ CONTACT_N = 2.0  # N: |f| above which the blade counts as on the face
 TRACE_DT = 0.02  # s: demonstrations are read at the traces' 50 Hz
 
 
-def cell_speeds(task: str, seed: int, t: np.ndarray, pose: np.ndarray,
+def layout(task: str, seed: int, variant: str = "default") -> dict:
+    """The layout parameters a trial of ``task`` at ``seed`` runs on (``env.reset(seed)``'s)."""
+    t = TASKS[task]()
+    t.set_variant(variant)
+    return t.draw(np.random.default_rng(seed))
+
+
+def cell_speeds(params: dict, seed: int, t: np.ndarray, pose: np.ndarray,
                 wrench: np.ndarray) -> dict:
     """Per-cell median ``v_s`` (mm/s; None where the blade never touched the cell) and the
-    farthest contact point (cm) of one run at layout ``seed`` (``t`` s, ``pose`` (N, 7) TCP,
-    ``wrench`` (N, 6) robot on environment, world)."""
-    params = TASKS[task]().draw(np.random.default_rng(seed))
+    farthest contact point (cm) of one run on the layout ``params`` (``t`` s, ``pose`` (N, 7)
+    TCP, ``wrench`` (N, 6) robot on environment, world)."""
     sf = surface_frame(params)
     u = np.array([sf.local(p[:3])[0] for p in pose])
     v = np.gradient(u, t)
@@ -61,7 +68,9 @@ def from_result(path: Path) -> tuple[str, list[dict]]:
             raise SystemExit(f"{path}: trial {tr['seed']} has no trace_file (rerun the eval "
                              f"with traces)")
         z = np.load(path.parent / tr["trace_file"])
-        row = cell_speeds(res["task"], int(tr["seed"]), z["t"], z["tcp_pose"], z["wrench"])
+        seed = int(tr["seed"])
+        params = layout(res["task"], seed, res.get("variant", "default"))
+        row = cell_speeds(params, seed, z["t"], z["tcp_pose"], z["wrench"])
         rows.append({**row, "cells_released": tr.get("cells_released"),
                      "success": tr["success"]})
     return res["task"], rows
@@ -75,7 +84,8 @@ def from_demos(directory: Path) -> tuple[str, list[dict]]:
         ep = load_episode(p)
         task, s = ep.task, ep.state
         k = max(1, int(round(TRACE_DT / float(np.median(np.diff(s.t))))))
-        row = cell_speeds(task, ep.seed, s.t[::k], s.tcp_pose[::k], s.wrench[::k])
+        row = cell_speeds(ep.meta["parameters"], ep.seed, s.t[::k], s.tcp_pose[::k],
+                          s.wrench[::k])
         rows.append({**row, "cells_released": None, "success": ep.success})
     return task, rows
 

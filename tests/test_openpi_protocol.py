@@ -158,3 +158,13 @@ def test_openpis_own_client_calls_fp_adapter_serve(server):
     assert client.get_server_metadata()["action_dt"] == 0.1
     reply = client.infer(sample_observation(32))
     assert reply["actions"].shape == (5, 8) and np.allclose(reply["t_rel"], 0.1 * np.arange(1, 6))
+
+
+def test_spawned_server_reports_its_uri_and_a_failed_start_names_the_policy(tmp_path):
+    from fp_adapter.serving.serve import bench_serve, spawn_serve
+
+    res = bench_serve(calls=10, image_size=16)  # spawn_serve of a policy holding the pose
+    assert res["calls"] == 10 and res["p50_ms"] > 0
+    missing = tmp_path / "no_such_policy.py"
+    with pytest.raises(RuntimeError, match=r"no_such_policy\.py exited: .*no_such_policy"):
+        spawn_serve([str(missing)], timeout_s=60)

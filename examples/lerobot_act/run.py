@@ -33,11 +33,12 @@ import argparse
 import json
 import os
 import shutil
-import socket
 import subprocess
 import sys
 import time
 from pathlib import Path
+
+from fp_adapter.serving.serve import spawn_serve
 
 ROOT = Path(__file__).resolve().parents[2]
 LEROBOT = "lerobot==0.4.4"
@@ -87,25 +88,6 @@ def lerobot_env(path: Path) -> Path:
         run([py, "-m", "pip", "install", "-e", f"{ROOT}[serve]"])
     ready.write_text(f"{LEROBOT}\n{ROOT}\n")
     return py
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def wait_for_port(port: int, proc: subprocess.Popen, timeout_s: float = 300.0) -> None:
-    """Until the server at ``port`` accepts a connection; stops if it exits first."""
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if proc.poll() is not None:
-            raise SystemExit(f"lerobot_act: the policy server exited ({proc.returncode})")
-        with socket.socket() as s:
-            if s.connect_ex(("127.0.0.1", port)) == 0:
-                return
-        time.sleep(0.5)
-    raise SystemExit(f"lerobot_act: no policy server on port {port} after {timeout_s:.0f} s")
 
 
 # ACT smaller than LeRobot's default (16 M parameters instead of 52 M: 3x faster steps on the CPU)
@@ -192,13 +174,10 @@ def main(argv: list[str] | None = None) -> int:
 
     ckpt = train_act(lpy, export, work / "act", args.act_steps, args.act_batch, args.act_chunk)
 
-    port = free_port()
-    server = subprocess.Popen([str(lpy), "-m", "fp_adapter", "serve", f"lerobot:{ckpt}",
-                               "--port", str(port)], stdout=sys.stderr)
+    log(f"serving lerobot:{ckpt} from LeRobot's environment")
+    server, uri = spawn_serve([f"lerobot:{ckpt}"], python=str(lpy), echo=True)
     rows: dict[str, dict] = {}
     try:
-        wait_for_port(port, server)
-        uri = f"ws://127.0.0.1:{port}"
         trial = ["--task", TASK, "--trials", args.trials, "--seed", args.seed,
                  "--latency", "0.1", "--json"]
         rows["act"] = wrap_row(fp + ["wrap", "--policy", uri] + trial, work / "act.json")

@@ -28,7 +28,8 @@ from fp_adapter.plugins.global_policy import GlobalPolicyAdapter, to_action_chun
 from fp_adapter.runtime.action_chunk import ChunkError, validate_chunk
 from fp_adapter.serving.openpi_protocol import packb, require_protocol, unpackb
 
-__all__ = ["PolicyServer", "answer", "server_metadata", "bench_serve", "sample_observation"]
+__all__ = ["PolicyServer", "answer", "server_metadata", "bench_serve", "sample_observation",
+           "spawn_serve"]
 
 
 def _writable(obj: Any) -> Any:
@@ -188,15 +189,53 @@ def policy(obs):
 '''
 
 
+def spawn_serve(args: list[str], python: str | None = None, timeout_s: float = 300.0,
+                echo: bool = False) -> tuple[Any, str]:
+    """Start ``python -m fp_adapter serve ARGS --port 0`` (``python``: this interpreter by
+    default, or another environment's, such as LeRobot's) and wait until it prints the
+    ``ws://HOST:PORT`` it bound; returns ``(process, uri)``. Its output (stdout and stderr) is
+    drained in a thread (echoed to this stderr with ``echo``), so a talkative policy never blocks
+    it and this process's stdout stays clean. A server that
+    exits first, or prints no URI within ``timeout_s`` s, is a ``RuntimeError`` with the tail of
+    its output (and is killed)."""
+    import re
+    import subprocess
+    import sys
+    from collections import deque
+
+    proc = subprocess.Popen([python or sys.executable, "-m", "fp_adapter", "serve", *args,
+                             "--port", "0"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True)
+    tail: deque[str] = deque(maxlen=20)
+    found: list[str] = []
+    ready = threading.Event()
+
+    def drain() -> None:
+        for line in proc.stdout:
+            tail.append(line)
+            if echo:
+                sys.stderr.write(line)
+            m = None if found else re.search(r" on (ws://\S+)", line)
+            if m is not None:
+                found.append(m.group(1))
+                ready.set()
+        ready.set()  # stderr closed: the server exited
+
+    threading.Thread(target=drain, name="fp-adapter-serve-stderr", daemon=True).start()
+    if not ready.wait(timeout_s) or not found:
+        proc.kill()
+        proc.wait(10)
+        why = "exited" if ready.is_set() else f"printed no ws:// URI within {timeout_s:.0f} s"
+        raise RuntimeError(f"fp-adapter serve {' '.join(args)} {why}: {''.join(tail).strip()}")
+    return proc, found[0]
+
+
 def bench_serve(policy_file: str | None = None, calls: int = 500,
                 image_size: int = 128) -> dict[str, Any]:
     """Loopback round-trip latency of the protocol (``fp-adapter bench serve``): ``fp-adapter
     serve`` of ``policy_file`` (default: a policy that holds the pose) in its own process on
     127.0.0.1 (in one process the client and server threads would share the GIL),
     :func:`~fp_adapter.serving.openpi_protocol.round_trip_latency` from this one."""
-    import re
-    import subprocess
-    import sys
     import tempfile
 
     from fp_adapter.serving.openpi_protocol import round_trip_latency
@@ -205,16 +244,9 @@ def bench_serve(policy_file: str | None = None, calls: int = 500,
         if policy_file is None:
             policy_file = str(Path(tmp) / "hold.py")
             Path(policy_file).write_text(_HOLD_FILE)
-        proc = subprocess.Popen([sys.executable, "-m", "fp_adapter", "serve", policy_file,
-                                 "--port", "0"], stderr=subprocess.PIPE, text=True)
+        proc, uri = spawn_serve([policy_file])
         try:
-            line = proc.stderr.readline() if proc.stderr else ""
-            m = re.search(r"on (ws://\S+)", line)
-            if m is None:
-                rest = proc.stderr.read() if proc.stderr and proc.poll() is not None else ""
-                raise RuntimeError(f"fp-adapter serve {policy_file} did not start: "
-                                   f"{(line + rest).strip()}")
-            res = round_trip_latency(m.group(1), sample_observation(image_size), calls=calls)
+            res = round_trip_latency(uri, sample_observation(image_size), calls=calls)
         finally:
             proc.terminate()
             proc.wait(10)
