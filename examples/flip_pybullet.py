@@ -104,10 +104,11 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def _print_trial(r: dict) -> None:
-    st = ", ".join(f"{k} {v:g}" for k, v in r["stages"].items())
-    print(f"  seed {r['seed']}: {st}; d = {r['pushed_distance_cm']:.3f} cm; max |f| "
-          f"{r['max_contact_force_n']:.1f} N; {r['wall_s']:.0f} s", flush=True)
+def _print_trial(r) -> None:
+    """One line per trial (``r``: a ``fp_adapter.evaluation.results.TrialResult``)."""
+    st = ", ".join(f"{k} {v:g}" for k, v in r.stages.items())
+    print(f"  seed {r.seed}: {st}; d = {r.metrics['pushed_distance_cm']:.3f} cm; max |f| "
+          f"{r.max_contact_force_n:.1f} N; {r.wall_s:.0f} s", flush=True)
 
 
 if __name__ == "__main__":

@@ -50,7 +50,7 @@ def trial(run, seed: int) -> dict:
     touch = np.flatnonzero((r[:, 3] > 1.0) & (r[:, 2] > -4.0))
     k = int(touch[0]) if len(touch) else len(r) - 1
     deep = int(r[:, 2].argmax())
-    return {"seed": seed, "stages": res["stages"], "clearance_mm": round(float(r[0, 5]), 2),
+    return {"seed": seed, "stages": res.stages, "clearance_mm": round(float(r[0, 5]), 2),
             "touched": bool(len(touch)),
             "lateral_at_touch_mm": [round(float(v), 2) for v in r[k, :2]],
             "lateral_at_max_depth_mm": [round(float(v), 2) for v in r[deep, :2]],

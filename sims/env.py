@@ -30,26 +30,26 @@ x (t - t_row)" is the target at every later tick until the next row. ``target_ho
 :meth:`TaskEnv.step` advances the target along the twist (False for ticks driven one by one, as
 ``fp_adapter.runtime.robot_interface.SimRobot`` does).
 
-Scripted external push (:class:`Disturbance`, a contact-robustness experiment): give
-``TaskEnv(..., disturbance=d)`` or call ``env.set_disturbance(d)`` (either takes effect at the next
-:meth:`TaskEnv.reset`; ``None`` switches it off). In each episode the force is applied to the named
-arm link on every 1 kHz tick of the window ``[t_on, t_off)``, which starts ``delay_s`` after the
-trigger fires and lasts ``duration_s``; ``env.disturbance_window`` holds ``(t_on, t_off)`` (s from
-reset) once the trigger has fired, ``None`` before (or if it never fires). The recorder gets the
-events ``"disturbance:on"`` and ``"disturbance:off"``. The push acts on the robot's own link, not on
-the tool, so the F/T sensor sees only its dynamic effect. The window also applies when
-``fp_adapter.runtime.robot_interface.SimRobot`` drives the env tick by tick.
+Scripted external push (:class:`fp_adapter.runtime.disturbance.Disturbance`, a contact-robustness
+experiment): give ``TaskEnv(..., disturbance=d)`` or call ``env.set_disturbance(d)`` (either takes
+effect at the next :meth:`TaskEnv.reset`; ``None`` switches it off). In each episode the force is
+applied to the named arm link on every 1 kHz tick of the window ``[t_on, t_off)``, which starts
+``delay_s`` after the trigger fires and lasts ``duration_s``; ``env.disturbance_window`` holds
+``(t_on, t_off)`` (s from reset) once the trigger has fired, ``None`` before (or if it never
+fires). The recorder gets the events ``"disturbance:on"`` and ``"disturbance:off"``. The push acts
+on the robot's own link, not on the tool, so the F/T sensor sees only its dynamic effect. The
+window also applies when ``fp_adapter.runtime.robot_interface.SimRobot`` drives the env tick by
+tick.
 """
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
 
 from fp_adapter.runtime.controller_types import CommandRejected, ControllerFault, MotionForceCommand
+from fp_adapter.runtime.disturbance import CONTACT_TRIGGER_N, Disturbance
 from fp_adapter.runtime.hybrid_controller import HybridForcePositionController
 from fp_adapter.runtime.robot_model import RobotModel
 from fp_adapter.spatial import matrix_to_quat
@@ -62,7 +62,6 @@ __all__ = ["TaskEnv", "Recorder", "Disturbance", "default_cameras", "CONTACT_TRI
            "WRENCH_HISTORY_S"]
 
 WRENCH_CONVENTION = "robot_on_environment; moment about tcp; world axes; gravity-compensated"
-CONTACT_TRIGGER_N = 2.0  # N: a "contact" trigger fires when the F/T force norm first exceeds it
 WRENCH_HISTORY_S = 2.0  # s of the 1 kHz wrench stream kept for the observation's wrench_history
 
 
@@ -98,52 +97,6 @@ def default_cameras(width: int = 128, height: int = 128, depth: bool = False) ->
             CameraSpec("wrist", width, height, fov_deg=70.0, mount="wrist", depth=depth))
 
 
-@dataclass(frozen=True)
-class Disturbance:
-    """A scripted external push on the arm: ``force`` (N, world axes) on robot link ``link`` (one
-    of :data:`fp_adapter_sims.base.ROBOT_LINKS`; default the Panda's forearm ``panda_link5``), at the
-    link's centre of mass, for ``duration_s`` seconds starting ``delay_s`` seconds after ``trigger``:
-
-    * ``"contact"``: the first tick at which the measured contact force (norm of the F/T force)
-      exceeds :data:`CONTACT_TRIGGER_N`;
-    * ``"phase:<name>"``: the first control step (50 Hz) at which the task's phase is ``<name>``;
-    * ``"time"``: the episode start (``t = 0``), so the window is ``[delay_s, delay_s + duration_s)``.
-
-    Invalid values (force not 3 finite numbers, ``duration_s <= 0``, ``delay_s < 0``, an unknown
-    link or trigger) raise :class:`ValueError`.
-    """
-
-    force: tuple[float, float, float]
-    duration_s: float
-    link: str = "panda_link5"
-    trigger: str = "contact"
-    delay_s: float = 0.5
-
-    def __post_init__(self) -> None:
-        try:
-            f = np.asarray(self.force, dtype=float).reshape(-1)
-        except (TypeError, ValueError):
-            f = np.full(1, np.nan)  # not numeric: rejected below
-        if f.shape != (3,) or not np.all(np.isfinite(f)):
-            raise ValueError(f"Disturbance: force must be 3 finite numbers (N), got {self.force!r}")
-        object.__setattr__(self, "force", tuple(float(v) for v in f))
-        if not (math.isfinite(float(self.duration_s)) and self.duration_s > 0):
-            raise ValueError(f"Disturbance: duration_s must be > 0 s, got {self.duration_s!r}")
-        if not (math.isfinite(float(self.delay_s)) and self.delay_s >= 0):
-            raise ValueError(f"Disturbance: delay_s must be >= 0 s, got {self.delay_s!r}")
-        if self.link not in ROBOT_LINKS:
-            raise ValueError(f"Disturbance: unknown link {self.link!r}; links are {list(ROBOT_LINKS)}")
-        if self.trigger not in ("contact", "time") and not (
-                self.trigger.startswith("phase:") and len(self.trigger) > len("phase:")):
-            raise ValueError(f"Disturbance: trigger {self.trigger!r} is not 'contact', 'time' or "
-                             "'phase:<name>'")
-
-    @property
-    def phase(self) -> str | None:
-        """The phase name of a ``"phase:<name>"`` trigger, else None."""
-        return self.trigger[len("phase:"):] if self.trigger.startswith("phase:") else None
-
-
 class TaskEnv:
     """One task on one backend. ``recorder`` (optional) receives every 1 kHz state sample,
     every image, the ground-truth frame at the control rate, and stage events."""
@@ -175,6 +128,9 @@ class TaskEnv:
         (``None``: no push). A ``"phase:<name>"`` trigger must name one of the task's phases."""
         if disturbance is not None and not isinstance(disturbance, Disturbance):
             raise TypeError(f"disturbance must be a Disturbance or None, got {type(disturbance)}")
+        if disturbance is not None and disturbance.link not in ROBOT_LINKS:
+            raise ValueError(f"Disturbance: unknown link {disturbance.link!r}; links are "
+                             f"{list(ROBOT_LINKS)}")
         phase = None if disturbance is None else disturbance.phase
         if phase is not None and phase not in self.task.power_source_prior:
             raise ValueError(f"Disturbance: task {self.task.name!r} has no phase {phase!r}; phases "

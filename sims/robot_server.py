@@ -19,10 +19,14 @@ environment about the TCP in world axes.
 from __future__ import annotations
 
 import argparse
+import os
 import socket
+import subprocess
 import sys
 import threading
 import time
+from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -36,7 +40,7 @@ from fp_adapter.runtime.robot_wire import (
     send_message,
 )
 
-__all__ = ["RobotServer", "main"]
+__all__ = ["RobotServer", "main", "spawn_sim_server", "ServerProcess"]
 
 
 class RobotServer:
@@ -181,7 +185,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--host", default="127.0.0.1")
     ap.add_argument("--port", type=int, default=0, help="0: a free port (printed)")
     args = ap.parse_args(argv)
-    from fp_adapter.plugins.builtin import make_task_env
+    from fp_adapter_sims.plugin import make_task_env
 
     env = make_task_env(args.task, args.backend, args.image_size,
                         tuple(c for c in args.cameras.split(",") if c), None)
@@ -195,6 +199,61 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         robot.close()
     return 0
+
+
+
+@dataclass
+class ServerProcess:
+    """A running ``fp_adapter_sims.robot_server`` child: its ``port`` and process; :meth:`stop` ends
+    it."""
+
+    port: int
+    proc: subprocess.Popen
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+
+    def __enter__(self) -> ServerProcess:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+
+def spawn_sim_server(task: str = "push-and-flip", mode: str = "stepped", image_size: int = 32,
+                     cameras: tuple[str, ...] = ("global",), backend: str = "pybullet",
+                     render: bool = True, startup_timeout_s: float = 60.0) -> ServerProcess:
+    """Start ``python -m fp_adapter_sims.robot_server`` (this interpreter, whose install provides
+    ``fp_adapter_sims``; this checkout first on ``PYTHONPATH``) on a free loopback port; returns
+    once it listens."""
+    root = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(
+        [str(root), *filter(None, [os.environ.get("PYTHONPATH")])])}
+    cmd = [sys.executable, "-m", "fp_adapter_sims.robot_server", "--task", task, "--mode", mode,
+           "--image-size", str(image_size), "--cameras", ",".join(cameras), "--backend", backend,
+           "--port", "0", *([] if render else ["--no-render"])]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=env)
+    line = _readline(proc, startup_timeout_s)
+    if not line.startswith("LISTENING "):
+        proc.kill()
+        err = proc.stderr.read() if proc.stderr else ""
+        raise RuntimeError(f"fp_adapter_sims.robot_server did not start: {line!r} {err[-2000:]}")
+    return ServerProcess(int(line.split()[1]), proc)
+
+
+def _readline(proc: subprocess.Popen, timeout_s: float) -> str:
+    out: list[str] = []
+    th = threading.Thread(target=lambda: out.append(proc.stdout.readline()), daemon=True)
+    th.start()
+    th.join(timeout_s)
+    return out[0].strip() if out else f"(no line within {timeout_s} s)"
 
 
 if __name__ == "__main__":

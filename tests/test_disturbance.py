@@ -8,9 +8,10 @@ import math
 import numpy as np
 import pytest
 
+from fp_adapter.runtime.disturbance import Disturbance
 from fp_adapter.spatial import pose7_split
 from fp_adapter_sims.base import ROBOT_LINKS
-from fp_adapter_sims.env import Disturbance, TaskEnv
+from fp_adapter_sims.env import TaskEnv
 from fp_adapter_sims.experts.base import motion
 from fp_adapter_sims.scenes import make_backend
 from fp_adapter_sims.tasks import make_task
@@ -44,7 +45,8 @@ class EventLog:
     ({"duration_s": 0.0}, "duration_s must be > 0"),
     ({"duration_s": math.inf}, "duration_s must be > 0"),
     ({"delay_s": -0.1}, "delay_s must be >= 0"),
-    ({"link": "panda_hand"}, "unknown link 'panda_hand'; links are .*panda_link5"),
+    ({"link": ""}, "link must be a robot link's name"),
+    ({"link": 5}, "link must be a robot link's name"),
     ({"trigger": "sometime"}, "trigger 'sometime'"),
     ({"trigger": "phase:"}, "trigger 'phase:'"),
 ])
@@ -67,6 +69,8 @@ def test_env_checks_phase_triggers_against_the_task():
         env.set_disturbance(Disturbance((0, 20, 0), 0.5, trigger="phase:insert"))
     with pytest.raises(TypeError):
         env.set_disturbance({"force": (0, 20, 0)})
+    with pytest.raises(ValueError, match="unknown link 'panda_hand'; links are .*panda_link5"):
+        env.set_disturbance(Disturbance((0, 20, 0), 0.5, link="panda_hand"))
     env.set_disturbance(Disturbance((0, 20, 0), 0.5, trigger="phase:flip"))
     env.set_disturbance(None)
     assert env.disturbance is None

@@ -13,6 +13,7 @@ import pytest
 import torch
 
 from fp_adapter.cli import cli, main
+from fp_adapter.evaluation.results import TrialResult
 from fp_adapter.evaluation.rollout import RolloutConfig, run_trial, scheduler_config
 from fp_adapter.learning.local_checkpoint import save_checkpoint
 from fp_adapter.learning.local_dataset import DerivedPhi
@@ -247,7 +248,7 @@ def test_results_are_named_from_the_file_stem_and_never_overwritten(tmp_path):
                 "ci95": {"push": [0.0, 1.0], "flip": [0.0, 1.0]}, "local": "ck",
                 "local_train_backend": None, "disturbance": None, "pushed_distance_cm": 0.0,
                 "pushed_distance_cm_std": 0.0, "pushed_distance_cm_max": 0.0,
-                "per_trial": [trial]}
+                "per_trial": [TrialResult.from_json(trial)]}
 
     a = write_results(res("pusher_v1", "derived"), tmp_path, command="x", plot=False)
     b = write_results(res("pusher_v2", "pusher_v2"), tmp_path, command="x", plot=False)

@@ -306,7 +306,7 @@ def test_zero_force_ablation_is_positive_with_a_force_pathway_and_zero_without(
 
 # -- the simulator's wrench history and the plug-in under wrap ------------------------------------
 def test_sim_observation_carries_the_1khz_wrench_history():
-    from fp_adapter.plugins.builtin import make_sim_robot
+    from fp_adapter_sims.plugin import make_sim_robot
 
     robot = make_sim_robot("push-and-flip", image_size=32)
     try:
@@ -357,14 +357,18 @@ def test_a_zero_force_result_records_its_options_and_is_written_apart(tmp_path):
     import json
 
     from fp_adapter.evaluation.eval_runs import write_results
-    from fp_adapter.evaluation.results import EvalResult
+    from fp_adapter.evaluation.results import EvalResult, TrialResult
 
     src = ROOT / "docs" / "results" / "v4" / "scrape-hard__pybullet__global__foar-global.json"
     plain = json.loads(src.read_text())
     plain.pop("name"), plain.pop("command")
+
+    def in_memory(res: dict) -> dict:  # a result as run_eval returns it: typed trials
+        return {**res, "per_trial": [TrialResult.from_json(t) for t in res["per_trial"]]}
+
     ablated = {**plain, "policy_options": {"checkpoint": "CK", "zero_force": "true"}}
-    w1 = write_results(dict(plain), tmp_path, plot=False)
-    w2 = write_results(dict(ablated), tmp_path, plot=False)
+    w1 = write_results(in_memory(plain), tmp_path, plot=False)
+    w2 = write_results(in_memory(ablated), tmp_path, plot=False)
     names = sorted(p.name for p in tmp_path.glob("*.json"))
     assert names == ["scrape-hard__pybullet__global__foar-global.json",
                      "scrape-hard__pybullet__global__foar-global__zero-force.json"], (w1, w2)

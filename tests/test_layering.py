@@ -1,8 +1,9 @@
-"""Imports run one way: fp_adapter's runtime never imports the simulators.
+"""Imports run one way: sims import fp_adapter, and no module of fp_adapter imports the simulator.
 
 Sims are backends and tasks; the controller, the robot interface and the control loop live in
-fp_adapter, which reaches a simulator only through the plug-in registry (the built-in plug-in
-registers the sims backends, tasks and the ``sim`` robot). The check reads every module's source
+fp_adapter, which reaches a simulator only through the plug-in registry: the simulator's plug-in
+(``fp_adapter_sims.plugin``, an entry point of this distribution) registers its backends, tasks,
+the ``sim`` robot and the commands that need a simulator. The check reads every module's source
 with ``ast``, so an import inside a function counts as much as one at the top.
 
 The folders ``sims/`` and ``plugins/`` install as the packages ``fp_adapter_sims`` and
@@ -20,20 +21,6 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 PKG = ROOT / "fp_adapter"
 SIMS = "fp_adapter_sims"  # the import name of sims/
-
-#: Modules that may reach sims, and why. Everything else in fp_adapter must not. Keyed by the
-#: dotted module name inside fp_adapter (``plugins.builtin`` is ``fp_adapter/plugins/builtin.py``;
-#: a package by its name: ``cli`` is ``fp_adapter/cli/__init__.py``).
-SIM_FACING = {
-    "plugins.builtin": "the built-in plug-in: registers sims' backends, tasks and the sim robot",
-    "cli.data_commands": "sim-only commands (collect, tasks)",
-    "evaluation.benchmarks": "benchmarks of the simulated controller",
-    "evaluation.scheduler_replay": "replays a scheduler trace on a simulated backend",
-    "evaluation.eval_runs": "the eval workers over the run builder",
-    "evaluation.run_spec": "the run builder: scripted pushes (sims' env.Disturbance), the video "
-                           "camera",
-    "plugins.manager": "validates task registrations against sims' Task base class",
-}
 
 
 def module_name(path: Path) -> str:
@@ -65,23 +52,33 @@ def test_the_check_sees_imports_at_any_depth(tmp_path):
     assert sims_imports(f) == [(4, "fp_adapter_sims.env"), (5, "fp_adapter_sims.tasks")]
 
 
-RUNTIME = sorted(p for p in PKG.rglob("*.py") if module_name(p) not in SIM_FACING)
+MODULES = sorted(PKG.rglob("*.py"))
 
 
-@pytest.mark.parametrize("path", RUNTIME, ids=lambda p: str(p.relative_to(ROOT)))
-def test_runtime_modules_do_not_import_sims(path):
+@pytest.mark.parametrize("path", MODULES, ids=lambda p: str(p.relative_to(ROOT)))
+def test_no_fp_adapter_module_imports_sims(path):
     assert not sims_imports(path), (f"{path.relative_to(ROOT)} imports sims at "
                                     f"{sims_imports(path)}: reach a simulator through the "
-                                    f"plug-in registry (fp_adapter.plugins.builtin)")
+                                    f"plug-in registry (fp_adapter_sims.plugin registers it)")
 
 
-def test_the_control_loop_is_among_the_checked_modules():
-    names = {module_name(p) for p in RUNTIME}
-    assert {"evaluation.rollout", "runtime.robot_interface", "runtime.scheduler",
-            "runtime.hybrid_controller", "runtime.socket_robot", "runtime.robot_wire",
-            "runtime.contact_limits"} <= names
-    assert set(SIM_FACING) <= {module_name(p) for p in PKG.rglob("*.py")}, \
-        "an allow-list entry is stale"
+def test_the_check_covers_every_layer():
+    names = {module_name(p) for p in MODULES}
+    assert {"evaluation.rollout", "evaluation.run_spec", "evaluation.benchmarks",
+            "runtime.robot_interface", "runtime.scheduler", "runtime.hybrid_controller",
+            "plugins.manager", "plugins.builtin", "cli.data_commands"} <= names
+
+
+def test_the_simulator_is_an_entry_point_of_this_distribution_loaded_as_a_built_in():
+    from fp_adapter.plugins.manager import make_plugin_manager, registrations
+
+    pm = make_plugin_manager(autoload=False)  # other distributions' entry points are off
+    info = pm.info["fp_adapter_sims"]
+    assert info.origin == "built-in" and info.module == "fp_adapter_sims.plugin"
+    assert {r.plugin for r in registrations("tasks", pm).values()} == {"fp_adapter_sims"}
+    blocked = make_plugin_manager(autoload=False, blocked=frozenset({"fp_adapter_sims"}))
+    assert registrations("tasks", blocked) == {} and registrations("backends", blocked) == {}
+    assert set(registrations("robots", blocked)) == {"socket"}
 
 
 #: No module of fp_adapter is longer than this (issue 14: a layout by role, no 2000-line files).

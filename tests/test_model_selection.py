@@ -20,6 +20,7 @@ from test_vision_policy import SIZE, _tiny_demo
 from fp_adapter.cli import main
 from fp_adapter.data.schema import episode_filename
 from fp_adapter.evaluation import eval_runs
+from fp_adapter.evaluation.results import TrialResult
 from fp_adapter.learning.local_checkpoint import (
     CONFIG_FILE,
     WEIGHTS_FILE,
@@ -64,7 +65,9 @@ def _cfg(**kw) -> TrainConfig:
 def _result(stages_per_trial: list[dict[str, float]], faults: int = 0) -> dict:
     """A canned ``run_eval`` result of trials with these stage values."""
     names = list(stages_per_trial[0])
-    return {"per_trial": [{"stages": st} for st in stages_per_trial], "stage_names": names,
+    trials = [TrialResult(seed=i, stages=st, success=all(v == 1.0 for v in st.values()),
+                          max_contact_force_n=0.0) for i, st in enumerate(stages_per_trial)]
+    return {"per_trial": trials, "stage_names": names,
             "stages": {n: float(np.mean([st[n] for st in stages_per_trial])) for n in names},
             "faults": faults, "free_space_engagements": 0, "seed_warning": None}
 

@@ -142,15 +142,11 @@ def fresh(monkeypatch):
     are rebuilt for the test and restored after it."""
     for var in (pmod.ENV_DISABLE_AUTOLOAD, pmod.ENV_BLOCK, pmod.ENV_PLUGINS):
         monkeypatch.delenv(var, raising=False)
-    before = dict(cli.commands)
     pmod.get_plugin_manager.cache_clear()
-    cli._plugin_commands_loaded = False
+    cli.unload_plugin_commands()
     yield monkeypatch
     pmod.get_plugin_manager.cache_clear()
-    cli.commands.clear()
-    cli.commands.update(before)
-    cli._plugin_commands_loaded = False
-    cli.plugin_commands = ()
+    cli.unload_plugin_commands()
     for name in [m for m in sys.modules if m.startswith("fake_fp_")]:
         del sys.modules[name]
 
@@ -259,7 +255,8 @@ def test_hook_fp_register_robots(installed):
 
     pm = make_plugin_manager()
     regs = registrations("robots", pm)
-    assert regs["sim"].plugin == "fp_adapter.plugins.builtin" and regs["fake-arm"].plugin == "fake"
+    assert regs["sim"].plugin == "fp_adapter_sims" and regs["fake-arm"].plugin == "fake"
+    assert regs["socket"].plugin == "fp_adapter.plugins.builtin"
     arm = make_from_registry("robots", "fake-arm", pm, host="10.0.0.2")
     assert isinstance(arm, RobotInterface) and arm.options == {"host": "10.0.0.2"}
     sim = make_from_registry("robots", "sim", pm, task="push-and-flip", image_size=32)
@@ -308,13 +305,14 @@ def test_hook_fp_classify_power_source(tmp_path, fresh):
 def test_hook_fp_register_commands(installed, capsys):
     pm = make_plugin_manager()
     group = click.Group("g")
-    assert register_plugin_commands(group, pm) == ["hello"]
+    assert register_plugin_commands(group, pm) == ["collect", "hello"]  # the simulator's, the fake's
     r = CliRunner().invoke(group, ["hello", "--name", "fp"])
     assert r.exit_code == 0 and r.output == "hello fp\n"
     # The real CLI finds it too, lists it, and `plugins` reports it.
     assert main(["hello"]) == 0 and capsys.readouterr().out.strip().endswith("hello world")
     assert main(["plugins", "--json"]) == 0
-    assert json.loads(capsys.readouterr().out)["commands"] == ["hello"]
+    assert json.loads(capsys.readouterr().out)["commands"] == [
+        "bench controller", "bench robot-loop", "collect", "hello"]
     # A plug-in may not replace a command.
     clash = click.Group("g2")
     clash.add_command(click.Command("hello", callback=lambda: None))
@@ -328,8 +326,11 @@ def test_builtins_load_without_autoload_and_list_their_hooks(fresh):
     pm = make_plugin_manager(autoload=False)
     rows = {p["name"]: p for p in list_plugins(pm)}
     b = rows["fp_adapter.plugins.builtin"]
-    assert b["origin"] == "built-in" and b["version"]
-    assert b["hooks"] == ["fp_register_backends", "fp_register_robots", "fp_register_tasks"]
+    assert b["origin"] == "built-in" and b["version"] and b["hooks"] == ["fp_register_robots"]
+    sims = rows["fp_adapter_sims"]  # the simulator: this distribution's own entry point
+    assert sims["origin"] == "built-in" and sims["distribution"] == "fp-adapter"
+    assert sims["hooks"] == ["fp_register_backends", "fp_register_commands",
+                             "fp_register_robots", "fp_register_tasks"]
     for name in pmod.BUILTIN_PLUGINS:
         assert rows[name]["origin"] == "built-in"
 
@@ -362,17 +363,19 @@ def test_entry_point_file_and_builtin_origins_in_plugins_json(installed, tmp_pat
 def test_disable_autoload_skips_entry_points(installed, monkeypatch):
     monkeypatch.setenv(pmod.ENV_DISABLE_AUTOLOAD, "1")
     names = {p["name"] for p in list_plugins(make_plugin_manager())}
-    assert "fake" not in names and "fp_adapter.plugins.builtin" in names
+    assert "fake" not in names and {"fp_adapter.plugins.builtin", "fp_adapter_sims"} <= names
     monkeypatch.setenv(pmod.ENV_DISABLE_AUTOLOAD, "0")
     assert "fake" in {p["name"] for p in list_plugins(make_plugin_manager())}
 
 
 def test_block_plugins_by_name(installed, tmp_path, monkeypatch):
-    monkeypatch.setenv(pmod.ENV_BLOCK, "fake, fp_adapter.plugins.builtin")
+    monkeypatch.setenv(pmod.ENV_BLOCK, "fake, fp_adapter_sims")
     pm = make_plugin_manager()
     names = {p["name"] for p in list_plugins(pm)}
-    assert "fake" not in names and "fp_adapter.plugins.builtin" not in names
-    assert registrations("backends", pm) == {}
+    assert "fake" not in names and "fp_adapter_sims" not in names
+    assert registrations("backends", pm) == {} and registrations("tasks", pm) == {}
+    with pytest.raises(ValueError, match="no tasks are registered.*fp-adapter distribution"):
+        pmod.resolve_task_name("flip", pm)
     f = tmp_path / "blocked_one.py"
     f.write_text("x = 1\n")
     monkeypatch.setenv(pmod.ENV_BLOCK, "blocked_one")
@@ -424,7 +427,7 @@ def test_check_pending_reports_unknown_hooks_and_bad_registrations(fresh):
 
     pm.register(Duplicate(), name="dup")
     with pytest.raises(PluginError, match="backend 'pybullet' is already registered by "
-                                          "fp_adapter.plugins.builtin"):
+                                          "entry point fp_adapter_sims = fp_adapter_sims.plugin"):
         check_pending(pm)
     pm.unregister(name="dup")
 
@@ -444,9 +447,39 @@ def test_check_pending_reports_unknown_hooks_and_bad_registrations(fresh):
             register("thing", object)
 
     pm.register(NotATask(), name="notatask")
-    with pytest.raises(PluginError, match="expected a subclass of fp_adapter_sims.tasks.base.Task"):
+    with pytest.raises(PluginError, match="object is not a task class .a subclass of "
+                                          "fp_adapter_sims.*it has no stages"):
         check_pending(pm)
     pm.unregister(name="notatask")
+
+    class HalfATask:
+        stages = ("push",)
+
+        def build(self, backend, params):
+            pass
+
+    class RegistersHalfATask:
+        @hookspecs.hookimpl
+        def fp_register_tasks(self, register):
+            register("half", HalfATask)
+
+    pm.register(RegistersHalfATask(), name="half")
+    with pytest.raises(PluginError, match=r"HalfATask is not a task class .*it has no half_credit, "
+                                          r"tool, duration_s"):
+        check_pending(pm)
+    pm.unregister(name="half")
+
+    class BadAliases:
+        @hookspecs.hookimpl
+        def fp_register_tasks(self, register):
+            from fp_adapter_sims.tasks.push_and_flip import PushAndFlip
+
+            register("flip2", PushAndFlip, aliases="f2")  # a string, not a list of names
+
+    pm.register(BadAliases(), name="badaliases")
+    with pytest.raises(PluginError, match="aliases must be names without spaces, got 'f2'"):
+        check_pending(pm)
+    pm.unregister(name="badaliases")
     check_pending(pm)  # clean again
 
 

@@ -254,10 +254,10 @@ def test_a_trial_whose_local_policy_never_worked_is_not_a_success():
         res = run_trial(pol, SimRobot(env), TEST_SEED_START, cfg, local=_AlwaysFails())
     finally:
         env.close()
-    assert res["local_inference_errors"] >= 3 and res["success"] is False
-    assert "produced no valid output" in res["local_fallback"]
-    assert "phi has 96 values" in res["local_fallback"]
-    assert set(res["stages"].values()) == {0.0} and "stages_measured" in res
+    assert res.local_inference_errors >= 3 and res.success is False
+    assert "produced no valid output" in res.local_fallback
+    assert "phi has 96 values" in res.local_fallback
+    assert set(res.stages.values()) == {0.0} and res.stages_measured is not None
 
 
 def test_every_result_counts_local_errors_and_global_failures(capsys):
@@ -285,9 +285,9 @@ def test_a_nan_policy_stops_the_trial_with_the_reason_recorded():
         res = run_trial(adapt(nan_after_one, "nan"), SimRobot(env), TEST_SEED_START, cfg)
     finally:
         env.close()
-    assert res["stop_reason"] is not None and "kept failing" in res["stop_reason"]
-    assert res["sim_s"] < 4.0 and res["global_inference_failures"] == len(calls) - 1
-    assert res["stop_reason"] in res["fault_messages"]
+    assert res.stop_reason is not None and "kept failing" in res.stop_reason
+    assert res.sim_s < 4.0 and res.global_inference_failures == len(calls) - 1
+    assert res.stop_reason in res.fault_messages
 
 
 def test_wrap_uses_test_seeds_and_warns_on_overlap_with_the_demos(tmp_path, capsys):

@@ -27,7 +27,7 @@ from fp_adapter.runtime.robot_wire import (
     encode,
     recv_message,
 )
-from fp_adapter.runtime.socket_robot import spawn_sim_server
+from fp_adapter_sims.robot_server import spawn_sim_server
 
 LIMITS = {"stiffness": (3000.0,) * 3 + (200.0,) * 3,
           "max_contact_wrench": (50.0,) * 3 + (10.0,) * 3, "max_force_axis_speed": (0.05, 0.5)}
@@ -111,16 +111,15 @@ def test_a_stepped_trial_over_the_socket_is_the_local_trial_bit_for_bit():
             res = run_trial(Descend(), remote, 3, cfg)
         finally:
             remote.close()
-    assert res["stages"] == {} and res["success"] is None, "no evaluator: not scored"
-    assert local["stages"] and local["success"] is False
-    moved = local["trace"]["tcp_pose"][-1, :3] - local["trace"]["tcp_pose"][0, :3]
+    assert res.stages == {} and res.success is None, "no evaluator: not scored"
+    assert local.stages and local.success is False
+    moved = local.trace["tcp_pose"][-1, :3] - local.trace["tcp_pose"][0, :3]
     assert moved[0] > 0.005 and moved[2] < -0.005, "the policy moved the arm"
-    for key, value in local["trace"].items():
-        assert value.dtype == res["trace"][key].dtype and np.array_equal(value,
-                                                                         res["trace"][key]), key
+    for key, value in local.trace.items():
+        assert value.dtype == res.trace[key].dtype and np.array_equal(value, res.trace[key]), key
     for key in ("sim_s", "max_contact_force_n", "scheduler", "inference_calls",
                 "command_rejections", "controller_limits"):
-        assert local[key] == res[key], key
+        assert getattr(local, key) == getattr(res, key), key
 
 
 def test_a_realtime_server_drives_the_threaded_scheduler_on_the_wall_clock():
@@ -132,8 +131,8 @@ def test_a_realtime_server_drives_the_threaded_scheduler_on_the_wall_clock():
             res = run_trial(Descend(), robot, 0, cfg)
         finally:
             robot.close()
-    loop = res["control_loop"]
-    assert res["sim_s"] >= 0.3 - 1e-6 and t_start >= 0.0
+    loop = res.control_loop
+    assert res.sim_s >= 0.3 - 1e-6 and t_start >= 0.0
     assert loop["ticks"] >= 2 and loop["period_ms"]["max"] >= loop["period_ms"]["p50"] > 0
-    assert 0 <= loop["missed_ticks"] <= round(res["sim_s"] / 0.001) + round(t_start / 0.001) + 1
-    assert res["scheduler"]["global_applied"] >= 1, "a chunk of the threaded inference arrived"
+    assert 0 <= loop["missed_ticks"] <= round(res.sim_s / 0.001) + round(t_start / 0.001) + 1
+    assert res.scheduler["global_applied"] >= 1, "a chunk of the threaded inference arrived"

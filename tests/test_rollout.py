@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from fp_adapter.evaluation.results import TrialResult
 from fp_adapter.evaluation.rollout import (
     METHOD,
     PrivilegedFeed,
@@ -41,8 +42,13 @@ class Recorder:
         return ActionChunk(t=obs.t + np.linspace(0.1, 1.0, 10), poses=poses, t_obs=obs.t)
 
 
-def _strip(trial: dict) -> dict:
-    return {k: v for k, v in trial.items() if k not in ("wall_s", "inference_s_mean")}
+def _strip(trial: TrialResult) -> dict:
+    return {k: v for k, v in trial.to_json().items() if k not in ("wall_s", "inference_s_mean")}
+
+
+def _trials(rows: list[dict]) -> list[TrialResult]:
+    """Trials from their JSON objects (task metrics as flat keys)."""
+    return [TrialResult.from_json(r) for r in rows]
 
 
 def test_injected_latency_is_on_the_simulated_clock_and_runs_are_reproducible():
@@ -56,8 +62,8 @@ def test_injected_latency_is_on_the_simulated_clock_and_runs_are_reproducible():
     b = evaluate(pol, cfg, policy_name="rec")
     assert _strip(a["per_trial"][0]) == _strip(b["per_trial"][0])
     tr = a["per_trial"][0]
-    assert tr["sim_s"] == pytest.approx(2.5, abs=1e-3) and tr["inference_calls"] == len(calls)
-    assert tr["scheduler"]["global_applied"] >= 2 and a["faults"] == 0
+    assert tr.sim_s == pytest.approx(2.5, abs=1e-3) and tr.inference_calls == len(calls)
+    assert tr.scheduler["global_applied"] >= 2 and a["faults"] == 0
     assert a["method"] == METHOD and a["latency"] == 0.6 and a["stages"] == {"push": 0.0,
                                                                              "flip": 0.0}
 
@@ -67,9 +73,9 @@ def test_measured_latency_by_default_and_a_fault_ends_the_trial():
     res = evaluate(pol, RolloutConfig(trials=1, image_size=32, cameras=("global",),
                                       max_duration_s=6.0))
     tr = res["per_trial"][0]
-    assert res["latency"] == "measured" and tr["inference_s_mean"] < 0.1
-    assert tr["controller_fault"] is not None and "contact wrench" in tr["controller_fault"]
-    assert tr["sim_s"] < 6.0, "the trial stopped at the fault"
+    assert res["latency"] == "measured" and tr.inference_s_mean < 0.1
+    assert tr.controller_fault is not None and "contact wrench" in tr.controller_fault
+    assert tr.sim_s < 6.0, "the trial stopped at the fault"
     assert res["faults"] >= 1 and res["max_contact_force_n"] > 60.0
 
 
@@ -85,7 +91,7 @@ def test_summary_averages_accumulated_stages_with_half_credit():
                "command_rejections": 2},
               {**base, "seed": 2, "stages": {"push": 0.0, "flip": 0.0}, "success": False,
                "pushed_distance_cm": 0.3, "max_contact_force_n": 12.0}]
-    s = summarize(trials, cfg, "p", stage_names=("push", "flip"))
+    s = summarize(_trials(trials), cfg, "p", stage_names=("push", "flip"))
     assert s["stages"] == {"push": pytest.approx(2 / 3, abs=1e-4), "flip": 0.5}
     assert s["final"] == 0.5 and s["success_rate"] == pytest.approx(1 / 3, abs=1e-4)
     assert s["pushed_distance_cm"] == 0.6 and s["max_contact_force_n"] == 12.0
@@ -152,7 +158,7 @@ def test_summary_averages_a_metric_over_the_trials_that_have_it():
             "scheduler": {}, "inference_calls": 1, "inference_s_mean": 0.01}
     trials = [{**base, "seed": 0}, {**base, "seed": 1, "scrape_force_mean_n": 12.0},
               {**base, "seed": 2, "scrape_force_mean_n": 20.0}]
-    out = summarize(trials, RolloutConfig(task="scrape-easy"), stage_names=("contact",))
+    out = summarize(_trials(trials), RolloutConfig(task="scrape-easy"), stage_names=("contact",))
     assert out["scrape_force_mean_n"] == 16.0 and out["final"] == 1.0
 
 
@@ -166,20 +172,21 @@ def test_summary_sums_free_space_engagements_and_records_limits_and_router():
     trials = [{**base, "seed": 0, "free_space_engagements": 2},
               {**base, "seed": 1, "free_space_engagements": 0},
               {**base, "seed": 2, "free_space_engagements": 1, "engaged_without_contact_s": 0.6}]
-    out = summarize(trials, RolloutConfig(method="force-policy"), stage_names=("push", "flip"))
+    out = summarize(_trials(trials), RolloutConfig(method="force-policy"),
+                    stage_names=("push", "flip"))
     assert out["free_space_engagements"] == 3  # summed, not averaged
     assert out["engaged_without_contact_s"] == 0.2  # mean s per trial
     assert out["controller_limits"] == lim
     assert (out["router"], out["contact_gate_n"]) == ("contact-gated", 1.0)
-    paper = summarize(trials, RolloutConfig(method="force-policy", router="paper"))
+    paper = summarize(_trials(trials), RolloutConfig(method="force-policy", router="paper"))
     assert (paper["router"], paper["contact_gate_n"]) == ("paper", None)
-    alone = summarize(trials, RolloutConfig(method="global+scheduler"))
+    alone = summarize(_trials(trials), RolloutConfig(method="global+scheduler"))
     assert (alone["router"], alone["contact_gate_n"]) == (None, None)  # no local policy to route
     other = {**lim, "max_contact_wrench": [80.0] * 3 + [30.0] * 3}
     with pytest.raises(ValueError, match="different controller limits"):
-        summarize([*trials, {**base, "seed": 3, "free_space_engagements": 0,
-                             "controller_limits": other}], RolloutConfig())
+        summarize(_trials([*trials, {**base, "seed": 3, "free_space_engagements": 0,
+                                     "controller_limits": other}]), RolloutConfig())
     legacy = [{k: v for k, v in tr.items() if k not in ("free_space_engagements",
                                                          "controller_limits")} for tr in trials]
-    out = summarize(legacy, RolloutConfig())
+    out = summarize(_trials(legacy), RolloutConfig())
     assert "free_space_engagements" not in out and "controller_limits" not in out

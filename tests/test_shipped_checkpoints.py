@@ -62,11 +62,11 @@ def test_shipped_pair_reaches_its_documented_success(task):
     res = run_eval(EvalSpec(task=task, policy="vision-global", local=str(local), trials=SEEDS,
                             seed=doc["seed"], workers=2, latency_s=doc["latency"],
                             local_latency_s=0.005))
-    got = sum(tr["stages"][final] for tr in res["per_trial"])
+    got = sum(tr.stages[final] for tr in res["per_trial"])
     assert got >= expected - 1.0, (task, got, expected)
     # A controller fault is a safety stop: no more of them than the documented row has there.
     faulted = {tr["seed"] for tr in doc["per_trial"] if tr["controller_fault"]}
-    assert sum(bool(tr["controller_fault"]) for tr in res["per_trial"]) <= len(faulted & set(seeds))
+    assert sum(bool(tr.controller_fault) for tr in res["per_trial"]) <= len(faulted & set(seeds))
     assert res["free_space_engagements"] == 0
     assert res["local_authority_fraction"] > 0.0
 

@@ -133,17 +133,17 @@ def _sent(task: str, **kw) -> tuple[dict, list[MotionForceCommand]]:
 def test_the_rollout_commands_and_records_the_task_limits():
     res, cmds = _sent("plug")
     lim = Plug.contact_limits
-    assert res["controller_limits"] == {**lim.to_json(), "source": "task:plug"}
+    assert res.controller_limits == {**lim.to_json(), "source": "task:plug"}
     assert cmds and all(np.array_equal(c.stiffness, lim.stiffness)
                         and np.array_equal(c.max_contact_wrench, lim.max_contact_wrench)
                         and c.max_force_axis_speed == lim.max_force_axis_speed for c in cmds)
-    assert res["free_space_engagements"] == 0 and res["engaged_without_contact_s"] == 0.0
+    assert res.free_space_engagements == 0 and res.engaged_without_contact_s == 0.0
 
 
 def test_an_override_is_commanded_and_recorded():
     res, cmds = _sent("plug", controller_limits={"stiffness": [4000.0] * 3 + [250.0] * 3})
-    assert res["controller_limits"]["source"] == "override"
-    assert res["controller_limits"]["overridden"] == ["stiffness"]
-    assert res["controller_limits"]["max_contact_wrench"] == list(
+    assert res.controller_limits["source"] == "override"
+    assert res.controller_limits["overridden"] == ["stiffness"]
+    assert res.controller_limits["max_contact_wrench"] == list(
         Plug.contact_limits.max_contact_wrench)
     assert all(np.array_equal(c.stiffness, [4000.0] * 3 + [250.0] * 3) for c in cmds)

@@ -199,10 +199,10 @@ def test_seeded_trial_trace_is_bitwise_the_reference_helpers_trace(worker, monke
         assert _patched(m) > 0
         assert spatial.quat_normalize is ref_quat_normalize
         ref = worker.run(20000)
-    assert fast["sim_s"] == ref["sim_s"] == 0.6
-    assert fast["scheduler"] == ref["scheduler"]
-    assert fast["local"] == ref["local"] and fast["local"]["calls"] > 20
-    ft, rt = fast["trace"], ref["trace"]
+    assert fast.sim_s == ref.sim_s == 0.6
+    assert fast.scheduler == ref.scheduler
+    assert fast.local == ref.local and fast.local["calls"] > 20
+    ft, rt = fast.trace, ref.trace
     assert ft["t"].shape[0] == rt["t"].shape[0] == 30
     for key in ("t", "wrench", "tcp_pose", "authority"):
         assert _same(ft[key], rt[key]), key

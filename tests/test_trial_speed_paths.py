@@ -411,8 +411,8 @@ def test_seeded_trial_trace_is_bitwise_the_readable_paths_trace(monkeypatch):
             ref = w.run(20000)
     finally:
         w.close()
-    assert fast["sim_s"] == ref["sim_s"] == 5.4
-    assert fast["scheduler"] == ref["scheduler"] and fast["local"] == ref["local"]
-    assert fast["scheduler"]["local_applied"] > 5 and fast["scheduler"]["global_applied"] > 1
+    assert fast.sim_s == ref.sim_s == 5.4
+    assert fast.scheduler == ref.scheduler and fast.local == ref.local
+    assert fast.scheduler["local_applied"] > 5 and fast.scheduler["global_applied"] > 1
     for key in ("t", "wrench", "tcp_pose", "authority"):
-        assert _same(fast["trace"][key], ref["trace"][key]), key
+        assert _same(fast.trace[key], ref.trace[key]), key

@@ -63,14 +63,11 @@ def _no_plugin_env(monkeypatch):
 
     for var in (pmod.ENV_DISABLE_AUTOLOAD, pmod.ENV_BLOCK, pmod.ENV_PLUGINS):
         monkeypatch.delenv(var, raising=False)
-    before = dict(cli.commands)
     pmod.get_plugin_manager.cache_clear()
+    cli.unload_plugin_commands()
     yield
     pmod.get_plugin_manager.cache_clear()
-    cli.commands.clear()
-    cli.commands.update(before)
-    cli._plugin_commands_loaded = False
-    cli.plugin_commands = ()
+    cli.unload_plugin_commands()
 
 
 def test_every_malformed_file_has_an_expectation():

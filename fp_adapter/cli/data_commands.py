@@ -1,5 +1,6 @@
-"""The commands on demonstrations: ``collect``, ``tasks``, ``inspect``, ``plot``, ``label``,
-``plot-frames`` and ``export lerobot``."""
+"""The commands on demonstrations: ``tasks``, ``inspect``, ``plot``, ``label``, ``plot-frames`` and
+``export lerobot`` (``collect``, which runs a simulated task's scripted expert, is the simulator
+plug-in's: ``fp_adapter_sims.plugin``)."""
 
 from __future__ import annotations
 
@@ -9,7 +10,6 @@ import sys
 import click
 
 from fp_adapter.cli.group import (
-    BACKENDS,
     _check_new_dir,
     _check_output_dir,
     _check_output_file,
@@ -20,59 +20,6 @@ from fp_adapter.methods import FRAME_METHODS
 
 
 @cli.command()
-@click.option("--task", required=True, help="Task name or alias (see `fp-adapter tasks`).")
-@click.option("--backend", type=BACKENDS, default="pybullet", show_default=True)
-@click.option("--episodes", type=click.IntRange(1, 100000), required=True)
-@click.option("--out", type=click.Path(file_okay=False), required=True,
-              help="Directory for episode_*.h5 files (each episode takes the lowest free index; "
-                   "nothing is overwritten, other collects may write there at the same time).")
-@click.option("--seed", type=int, default=0, show_default=True,
-              help="The episode of index I uses layout seed SEED + I (no seed is recorded twice).")
-@click.option("--workers", type=click.IntRange(1, 64), default=1, show_default=True,
-              help="Parallel processes.")
-@click.option("--image-size", type=click.IntRange(16, 1024), default=128, show_default=True,
-              help="Square camera resolution in px.")
-@click.option("--expert-option", "expert_options", multiple=True, metavar="KEY=VALUE",
-              help="Option of the task's scripted expert (repeatable; recorded in each "
-                   "episode's meta), e.g. plug's recovery_fraction=0.6: that share of the "
-                   "episodes touches beside the hole and recovers.")
-@click.option("--json", "as_json", is_flag=True, help="Print one JSON summary object.")
-def collect(task: str, backend: str, episodes: int, out: str, seed: int, workers: int,
-            image_size: int, expert_options: tuple[str, ...], as_json: bool) -> None:
-    """Record demonstrations of TASK with its scripted expert (force-feedback stand-in).
-
-    Each episode is one HDF5 file (1 kHz state, 15 Hz global and wrist images with per-frame
-    checksums, ground-truth interaction frames, stages), written atomically and created
-    exclusively: an interrupted run keeps every finished one, concurrent collects into one
-    directory interleave their indices, and a resumed one fills gaps and continues. Stale temp
-    files and claims of crashed writers are removed first. JSON keys: task, backend, episodes,
-    out, files, seeds, success_rate, wall_s_per_episode, sim_s_per_episode, failed_seeds,
-    removed_stale.
-    """
-    from pathlib import Path
-
-    from fp_adapter.data.recording_safety import clean_stale
-    from fp_adapter.evaluation.run_spec import parse_options
-    from fp_adapter_sims.collect import collect as run_collect
-    from fp_adapter_sims.tasks import resolve_task_name
-
-    task = resolve_task_name(task)
-    _check_output_dir(out)
-    removed = clean_stale(out) if Path(out).is_dir() else []
-    res = run_collect(task, backend, episodes, out, seed=seed, workers=workers,
-                      image_size=image_size, progress=not as_json,
-                      expert_options=parse_options(expert_options, "--expert-option"))
-    summary = {"task": task, "backend": backend, "episodes": len(res), "out": out,
-               "files": [Path(r["path"]).name for r in res], "seeds": [r["seed"] for r in res],
-               "success_rate": sum(r["success"] for r in res) / len(res),
-               "wall_s_per_episode": round(sum(r["wall_s"] for r in res) / len(res), 3),
-               "sim_s_per_episode": round(sum(r["sim_s"] for r in res) / len(res), 3),
-               "failed_seeds": [r["seed"] for r in res if not r["success"]],
-               "removed_stale": removed}
-    _emit(summary, as_json)
-
-
-@cli.command()
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 def tasks(as_json: bool) -> None:
     """List the tasks, their stages, tools, force bands, object variants (`eval --variant`) and
@@ -80,17 +27,19 @@ def tasks(as_json: bool) -> None:
 
     JSON: {task: {stages, half_credit, tool, force_band_n, duration_s, variants: {name:
     overrides}, aliases}}."""
-    from fp_adapter_sims.tasks import TASK_ALIASES, TASKS
+    from fp_adapter.plugins.manager import registrations
 
-    aliases = {name: sorted(a for a, c in TASK_ALIASES.items() if c == name) for name in TASKS}
+    regs = registrations("tasks")
+    classes = {name: reg.factory for name, reg in regs.items()}
+    aliases = {name: sorted(reg.extra.get("aliases", ())) for name, reg in regs.items()}
     if as_json:
         click.echo(json.dumps({name: {
             "stages": list(cls.stages), "half_credit": list(cls.half_credit),
             "tool": cls.tool.name, "force_band_n": list(cls.force_band_n),
             "duration_s": cls.duration_s, "variants": cls.variants, "aliases": aliases[name]}
-            for name, cls in sorted(TASKS.items())}, default=str))
+            for name, cls in sorted(classes.items())}, default=str))
         return
-    for name, cls in sorted(TASKS.items()):
+    for name, cls in sorted(classes.items()):
         extra = sorted(set(cls.variants) - {"default"})
         click.echo(f"{name:>14}: stages {', '.join(cls.stages)}; tool {cls.tool.name}; "
                    f"force band {cls.force_band_n[0]:g}-{cls.force_band_n[1]:g} N"

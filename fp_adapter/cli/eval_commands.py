@@ -14,6 +14,7 @@ from fp_adapter.cli.group import (
     _check_output_file,
     cli,
 )
+from fp_adapter.evaluation.results import TrialResult, json_default
 from fp_adapter.methods import RUN_METHODS
 
 RUN_METHOD_CHOICE = click.Choice(RUN_METHODS)
@@ -178,12 +179,12 @@ def wrap_cmd(file: str | None, policy_name: str | None, trials: int, save_plugin
                      policy_name if file is not None else None, trials, run)
     done = [0]
 
-    def on_trial(r: dict) -> None:
+    def on_trial(r: TrialResult) -> None:
         done[0] += 1
         if not as_json:
-            st = ", ".join(f"{n} {v:g}" for n, v in r["stages"].items())
-            click.echo(f"trial {done[0]}/{trials} (seed {r['seed']}): {st}; "
-                       f"{r['sim_s']:.1f} s simulated in {r['wall_s']:.1f} s", err=True)
+            st = ", ".join(f"{n} {v:g}" for n, v in r.stages.items())
+            click.echo(f"trial {done[0]}/{trials} (seed {r.seed}): {st}; "
+                       f"{r.sim_s:.1f} s simulated in {r.wall_s:.1f} s", err=True)
 
     res = wrap(spec, save_plugin=save_plugin, on_trial=on_trial)
     if "package" not in res:
@@ -194,7 +195,7 @@ def wrap_cmd(file: str | None, policy_name: str | None, trials: int, save_plugin
     if res.get("seed_warning"):
         click.echo(f"fp-adapter: warning: {res['seed_warning']}", err=True)
     if as_json:
-        click.echo(json.dumps(res))
+        click.echo(json.dumps(res, default=json_default))
         return
     if "package" in res:
         click.echo(f"validated {res['policy']} ({res['plugin']}): {res['validation']}")
@@ -263,11 +264,11 @@ def eval_cmd(policy: str, policy_name: str | None, trials: int, workers: int, ex
         bar = tqdm(total=trials, desc=f"{spec.task} {spec.method}", unit="trial",
                    file=sys.stderr)
 
-    def on_trial(r: dict) -> None:
+    def on_trial(r: TrialResult) -> None:
         if bar is not None:
             bar.update(1)
-            bar.set_postfix_str(f"seed {r['seed']}: " + " ".join(
-                f"{n} {v:g}" for n, v in r["stages"].items()))
+            bar.set_postfix_str(f"seed {r.seed}: " + " ".join(
+                f"{n} {v:g}" for n, v in r.stages.items()))
 
     try:
         res = run_eval(spec, on_trial)

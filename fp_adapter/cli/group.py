@@ -31,6 +31,18 @@ class PluginCommandsGroup(click.Group):
             self.plugin_commands = tuple(register_plugin_commands(self))
             self._plugin_commands_loaded = True
 
+    def unload_plugin_commands(self) -> None:
+        """Remove the commands plug-ins added (at any depth), so that the next lookup registers
+        them again from the plug-in manager of that time."""
+        for full in self.plugin_commands:
+            *path, name = full.split(" ")
+            group: click.Group = self
+            for part in path:
+                group = group.commands[part]  # type: ignore[assignment]
+            group.commands.pop(name, None)
+        self.plugin_commands = ()
+        self._plugin_commands_loaded = False
+
     def list_commands(self, ctx: click.Context) -> list[str]:
         self._load_plugin_commands()
         return super().list_commands(ctx)
@@ -84,7 +96,16 @@ def cli(ctx: click.Context, debug: bool) -> None:
     ctx.obj["debug"] = debug
 
 
-@cli.group()
+class PluginSubgroup(PluginCommandsGroup):
+    """A group of the root that plug-ins may add to (``cli.commands["bench"].add_command``): the
+    root's plug-in commands are loaded the first time one of its commands is not found or its
+    commands are listed."""
+
+    def _load_plugin_commands(self) -> None:
+        cli._load_plugin_commands()
+
+
+@cli.group(cls=PluginSubgroup)
 def bench() -> None:
     """Timing benchmarks; every figure is a ratio measured within one run."""
 

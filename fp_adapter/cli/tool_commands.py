@@ -1,4 +1,6 @@
-"""``fp-adapter doctor``, ``plugins``, ``serve`` and the ``bench`` commands."""
+"""``fp-adapter doctor``, ``plugins``, ``serve`` and the ``bench`` commands that need no simulator
+(``bench controller`` and ``bench robot-loop`` are the simulator plug-in's:
+``fp_adapter_sims.plugin``)."""
 
 from __future__ import annotations
 
@@ -7,26 +9,7 @@ import sys
 
 import click
 
-from fp_adapter.cli.group import BACKENDS, _emit, bench, cli
-
-
-@bench.command("controller")
-@click.option("--backend", type=BACKENDS, default="pybullet", show_default=True,
-              help="Simulation backend to close the loop on.")
-@click.option("--ticks", type=click.IntRange(100, 10**6), default=3000, show_default=True,
-              help="1 kHz ticks per timing block.")
-@click.option("--blocks", type=click.IntRange(1, 100), default=5, show_default=True,
-              help="Blocks; the median block is reported.")
-@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
-def bench_controller_cmd(backend: str, ticks: int, blocks: int, as_json: bool) -> None:
-    """Cost of a 1 kHz tick (sensing + controller + physics) while pressing 15 N on a surface.
-
-    Prints physics_step_us (torque check + engine step), full_step_us (sensing + pinocchio +
-    hybrid law + physics) and ratio = full / physics, all from the same ticks.
-    """
-    from fp_adapter.evaluation.benchmarks import bench_controller
-
-    _emit(bench_controller(backend, ticks=ticks, blocks=blocks), as_json)
+from fp_adapter.cli.group import _emit, bench, cli
 
 
 @bench.command("dtw")
@@ -188,22 +171,3 @@ def bench_serve_cmd(policy_file: str | None, calls: int, image_size: int,
     from fp_adapter.serving.serve import bench_serve
 
     _emit(bench_serve(policy_file, calls=calls, image_size=image_size), as_json)
-
-
-@bench.command("robot-loop")
-@click.option("--seconds", type=click.FloatRange(0.2, 600.0), default=3.0, show_default=True,
-              help="Robot time per case (s).")
-@click.option("--inference", "inference_s", type=click.FloatRange(0.0, 5.0), default=0.08,
-              show_default=True, help="Wall time (s) of each global inference.")
-@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
-def bench_robot_loop_cmd(seconds: float, inference_s: float, as_json: bool) -> None:
-    """Jitter of the 1 kHz control loop against a robot in another process.
-
-    A realtime fp_adapter_sims.robot_server ticks at 1 kHz on its wall clock; run_trial drives it over
-    the loopback socket with the threaded runner and a slow global policy (INFERENCE s per call)
-    that sleeps or computes in Python, in a thread or in its own process. Per case: the loop's
-    tick period p50 / p99 / max (ms) and the server ticks that ran without a new command.
-    """
-    from fp_adapter.evaluation.benchmarks import bench_robot_loop
-
-    _emit(bench_robot_loop(seconds=seconds, inference_s=inference_s), as_json)

@@ -53,7 +53,7 @@ from typing import Any
 import numpy as np
 
 from fp_adapter.data.seeds import overlap_warning
-from fp_adapter.evaluation.results import EvalResult, is_zero_force
+from fp_adapter.evaluation.results import EvalResult, TrialResult, is_zero_force, json_default
 from fp_adapter.evaluation.rollout import resolve_task, summarize
 from fp_adapter.evaluation.run_spec import (
     EXECUTORS,
@@ -64,6 +64,7 @@ from fp_adapter.evaluation.run_spec import (
     policy_label,
     resolve_policy_file,
 )
+from fp_adapter.runtime.robot_interface import evaluator_of
 from fp_adapter.runtime.router import DEFAULT_CONTACT_GATE_N, DEFAULT_ROUTER, PAPER
 
 __all__ = [
@@ -139,7 +140,7 @@ class _Worker:
             self.run_.close()
             raise
         r = self.run_
-        self.cand, self.env, self.robot, self.config = r.candidate, r.env, r.robot, r.config
+        self.cand, self.robot, self.config = r.candidate, r.robot, r.config
         self.feed, self.local, self.local_info = r.feed, r.local, r.local_info
         self.label = r.label
         self.phi_source = phi_source(r.policy, self.label)
@@ -149,7 +150,7 @@ class _Worker:
     def policy(self) -> Any:
         return self.run_.policy
 
-    def run(self, seed: int) -> dict:
+    def run(self, seed: int) -> TrialResult:
         """One trial with layout seed ``seed``. The policy is rebuilt with ``seed`` in its
         context and the global RNGs are seeded with it, so that a trial's outcome does not depend
         on which worker ran it or on the trials before it."""
@@ -164,7 +165,7 @@ class _Worker:
         res = run_trial(self.policy, self.robot, seed, self.config, self.feed, self.local,
                         on_step=None if frames is None else _VideoTap(frames))
         if frames is not None:
-            res["video_frames"] = np.stack(frames) if frames else np.zeros((0, 1, 1, 3), np.uint8)
+            res.video_frames = np.stack(frames) if frames else np.zeros((0, 1, 1, 3), np.uint8)
         return res
 
     def close(self) -> None:
@@ -180,15 +181,14 @@ class _VideoTap:
         self._t = -math.inf
 
     def __call__(self, robot: Any, reading: Any, out: Any) -> None:
-        env = robot.env  # a SimRobot: the video camera is the simulator's
-        fr = env.latest_image(VIDEO_CAMERA)
+        fr = robot.env.latest_image(VIDEO_CAMERA)  # a SimRobot: the camera is the simulator's
         if fr is None or fr.t <= self._t:
             return
         self._t = fr.t
         from fp_adapter.evaluation.video import annotate
 
         f = float(np.linalg.norm(reading.wrench[:3]))
-        stages = " ".join(f"{k}:{v:g}" for k, v in env.task.tracker.scores().items())
+        stages = " ".join(f"{k}:{v:g}" for k, v in evaluator_of(robot).scores().items())
         self.frames.append(annotate(fr.rgb, f"t {fr.t:5.2f} s  |f| {f:5.1f} N  {out.authority}",
                                     stages))
 
@@ -220,7 +220,7 @@ def _run_seed(seed: int) -> dict:
 
 def _info_of(w: _Worker) -> dict:
     return {"policy": w.cand.name, "privileged": w.cand.privileged, "plugin": w.cand.source,
-            "validation": w.validation, "stage_names": list(w.env.task.stages),
+            "validation": w.validation, "stage_names": list(evaluator_of(w.robot).stage_names),
             "policy_label": w.label, "phi_source": w.phi_source, "seed_sources": w.seed_sources,
             **w.local_info}
 
@@ -230,8 +230,8 @@ def _worker_info(_: int) -> dict:
 
 
 # -- executors ----------------------------------------------------------------------------------
-def _run_local(spec: RunSpec, seeds: list[int], on_trial: Callable[[dict], None]) -> tuple[
-        dict, list[dict]]:
+def _run_local(spec: RunSpec, seeds: list[int], on_trial: Callable[[TrialResult], None]
+               ) -> tuple[dict, list[TrialResult]]:
     if spec.workers == 1:
         w = _Worker(spec)
         try:
@@ -256,8 +256,8 @@ def _run_local(spec: RunSpec, seeds: list[int], on_trial: Callable[[dict], None]
     return info, [results[s] for s in seeds]
 
 
-def _run_ray(spec: RunSpec, seeds: list[int], on_trial: Callable[[dict], None]) -> tuple[
-        dict, list[dict]]:
+def _run_ray(spec: RunSpec, seeds: list[int], on_trial: Callable[[TrialResult], None]
+             ) -> tuple[dict, list[TrialResult]]:
     import ray
 
     if not ray.is_initialized():
@@ -277,7 +277,7 @@ def _run_ray(spec: RunSpec, seeds: list[int], on_trial: Callable[[dict], None]) 
             done, _ = ray.wait(list(pending), num_returns=1)
             a = pending.pop(done[0])
             r = ray.get(done[0])
-            results[r["seed"]] = r
+            results[r.seed] = r
             on_trial(r)
             if queue:
                 pending[a.run.remote(queue.pop(0))] = a
@@ -296,12 +296,12 @@ class _RayWorker:
     def info(self) -> dict:
         return _info_of(self.w)
 
-    def run(self, seed: int) -> dict:
+    def run(self, seed: int) -> TrialResult:
         return self.w.run(seed)
 
 
 # -- the evaluation ---------------------------------------------------------------------------
-def run_eval(spec: RunSpec, on_trial: Callable[[dict], None] | None = None) -> dict:
+def run_eval(spec: RunSpec, on_trial: Callable[[TrialResult], None] | None = None) -> dict:
     """Run the trials of ``spec`` and return the result object (module docstring) with the
     per-trial ``trace`` arrays (and ``video_frames``) still inside ``per_trial``;
     :func:`write_results` writes and strips them."""
@@ -314,10 +314,10 @@ def run_eval(spec: RunSpec, on_trial: Callable[[dict], None] | None = None) -> d
     names = tuple(info["stage_names"])
     res = summarize(trials, cfg, info["policy"], info["privileged"], names)
     res["stage_names"] = list(names)
-    res["ci95"] = {n: [round(v, 4) for v in ci95([tr["stages"][n] for tr in trials])]
+    res["ci95"] = {n: [round(v, 4) for v in ci95([tr.stages[n] for tr in trials])]
                    for n in names}
-    if "pushed_distance_cm" in trials[0]:
-        d = np.array([tr["pushed_distance_cm"] for tr in trials], float)
+    if "pushed_distance_cm" in trials[0].metrics:
+        d = np.array([tr.metrics["pushed_distance_cm"] for tr in trials], float)
         res["pushed_distance_cm_std"] = round(float(d.std(ddof=1)) if d.size > 1 else 0.0, 3)
         res["pushed_distance_cm_max"] = round(float(d.max()), 3)
     res.update({k: info.get(k) for k in ("local", "local_labels", "local_train_backend",
@@ -336,10 +336,11 @@ def run_eval(spec: RunSpec, on_trial: Callable[[dict], None] | None = None) -> d
 
 
 def _effective_disturbance(d: dict | None) -> dict | None:
-    """The push as applied: every field of ``fp_adapter_sims.env.Disturbance``, defaults filled in."""
+    """The push as applied: every field of :class:`~fp_adapter.runtime.disturbance.Disturbance`,
+    defaults filled in."""
     if not d:
         return None
-    from fp_adapter_sims.env import Disturbance
+    from fp_adapter.runtime.disturbance import Disturbance
 
     return {k: list(v) if isinstance(v, tuple) else v
             for k, v in dataclasses.asdict(Disturbance(**d)).items()}
@@ -352,12 +353,13 @@ def _add_band(res: dict, demos: str) -> None:
     res["force_band_n"] = [round(float(x), 3) for x in band["band"]]
     fr = []
     for tr in res["per_trial"]:
-        tc = tr.get("trace")
+        tc = tr.trace
         if tc is not None:
             f = in_band_fraction(tc["t"], tc["wrench"], band["band"])
-            tr["in_band_fraction"] = round(f, 4) if math.isfinite(f) else None  # None: no contact
-            if tr["in_band_fraction"] is not None:
-                fr.append(tr["in_band_fraction"])
+            tr.in_band_fraction = round(f, 4) if math.isfinite(f) else None  # None: no contact
+            tr.band_checked = True
+            if tr.in_band_fraction is not None:
+                fr.append(tr.in_band_fraction)
     res["in_band_fraction"] = round(float(np.mean(fr)), 4) if fr else None
     res["_band"] = band
 
@@ -368,8 +370,7 @@ def drop_arrays(res: dict) -> dict:
     ``res``."""
     res.pop("_band", None)
     for tr in res["per_trial"]:
-        tr.pop("trace", None)
-        tr.pop("video_frames", None)
+        tr.trace = tr.video_frames = None
     return res
 
 
@@ -405,18 +406,18 @@ def write_results(res: dict, out_dir: str | os.PathLike, command: str | None = N
     traces = []
     written: dict[str, Any] = {"traces": [], "videos": []}
     for tr in res["per_trial"]:
-        tc = tr.pop("trace", None)
-        frames = tr.pop("video_frames", None)
+        tc, frames = tr.trace, tr.video_frames
+        tr.trace = tr.video_frames = None
         if tc is not None:
-            p = out / "traces" / name / f"trial_{tr['seed']}.npz"
+            p = out / "traces" / name / f"trial_{tr.seed}.npz"
             _save_npz_atomic(p, tc)
-            tr["trace_file"] = str(p.relative_to(out))
-            traces.append({**tc, "success": tr["success"], "seed": tr["seed"]})
+            tr.trace_file = str(p.relative_to(out))
+            traces.append({**tc, "success": tr.success, "seed": tr.seed})
             written["traces"].append(str(p))
         if frames is not None and len(frames):
-            p = out / "videos" / name / f"trial_{tr['seed']}.mp4"
+            p = out / "videos" / name / f"trial_{tr.seed}.mp4"
             write_video(p, frames, fps=15.0)
-            tr["video_file"] = str(p.relative_to(out))
+            tr.video_file = str(p.relative_to(out))
             written["videos"].append(str(p))
     if plot and traces:
         from fp_adapter.evaluation.plots import plot_force_profiles
@@ -429,7 +430,7 @@ def write_results(res: dict, out_dir: str | os.PathLike, command: str | None = N
         written["plot"] = str(p)
     p = out / f"{name}.json"
     # Written through the typed result: a result that breaks its schema is never written.
-    plain = json.loads(json.dumps(res, default=_json_default))
+    plain = json.loads(json.dumps(res, default=json_default))
     _write_json_atomic(p, EvalResult.from_json(plain, str(p)).to_json())
     written["result"] = str(p)
     if name != base:
@@ -454,15 +455,7 @@ def _write_json_atomic(path: Path, obj: Any) -> None:
     from fp_adapter.atomic_io import atomic_write
 
     path.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write(path, (json.dumps(obj, indent=1, default=_json_default) + "\n").encode())
-
-
-def _json_default(o: Any) -> Any:
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+    atomic_write(path, (json.dumps(obj, indent=1, default=json_default) + "\n").encode())
 
 
 def _save_npz_atomic(path: Path, arrays: dict[str, np.ndarray]) -> None:
@@ -492,12 +485,9 @@ def stage_line(res: dict) -> str:
 def summary_view(res: dict, keep: Sequence[str] = ()) -> dict:
     """``res`` without the bulky per-trial scheduler statistics (for ``--json`` output)."""
     out = dict(res)
-    out["per_trial"] = [{k: v for k, v in tr.items() if k in ("seed", "stages", "success",
-                                                              "max_contact_force_n",
-                                                              "pushed_distance_cm",
-                                                              "in_band_fraction",
-                                                              "local_authority_fraction",
-                                                              "controller_fault",
-                                                              "free_space_engagements", *keep)}
+    shown = ("seed", "stages", "success", "max_contact_force_n", "pushed_distance_cm",
+             "in_band_fraction", "local_authority_fraction", "controller_fault",
+             "free_space_engagements", *keep)
+    out["per_trial"] = [{k: v for k, v in tr.to_json().items() if k in shown}
                         for tr in res["per_trial"]]
     return out

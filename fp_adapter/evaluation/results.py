@@ -29,7 +29,8 @@ from typing import Any
 
 from fp_adapter.methods import RUN_METHODS
 
-__all__ = ["TrialResult", "EvalResult", "FLIP", "DISTURBANCE_KEYS", "json_keys", "is_zero_force"]
+__all__ = ["TrialResult", "EvalResult", "FLIP", "DISTURBANCE_KEYS", "json_keys", "is_zero_force",
+           "json_default"]
 
 FLIP = "push-and-flip"
 DISTURBANCE_KEYS = ("force", "duration_s", "link", "trigger", "delay_s")
@@ -136,8 +137,14 @@ def _dump_fields(obj: Any, skip: tuple[str, ...] = ()) -> dict[str, Any]:
 
 @dataclass(kw_only=True)
 class TrialResult:
-    """One trial (keys: :mod:`fp_adapter.evaluation.rollout`'s docstring). ``stages``: accumulated
-    stage-wise scores in [0, 1]; times in s, forces in N."""
+    """One trial, as :func:`fp_adapter.evaluation.rollout.run_trial` returns it (keys:
+    :mod:`fp_adapter.evaluation.rollout`'s docstring). ``stages``: accumulated stage-wise scores in
+    [0, 1]; times in s, forces in N.
+
+    Three fields live in memory only and are never written: ``trace`` (the 50 Hz arrays ``t``,
+    ``wrench``, ``tcp_pose``, ``authority``; written to an npz file, named by ``trace_file``),
+    ``video_frames`` (written to an mp4, ``video_file``) and ``local_call_ms`` (the local
+    policy's call durations, ms, pooled into the run's ``local_latency_ms``)."""
 
     _METRICS_AFTER = "controller_limits"
 
@@ -168,9 +175,13 @@ class TrialResult:
     in_band_fraction: float | None = _f((NUM, None), None)
     trace_file: str | None = _f((str, None), None, omit=True)
     video_file: str | None = _f((str, None), None, omit=True)
+    control_loop: dict | None = _f((dict, None), None, omit=True)  # threaded runner only
     metrics: dict[str, float] = field(default_factory=dict)
     disturbed: bool = False  # the run pushed the arm: disturbance_window is written
     band_checked: bool = False  # the run had a force band: in_band_fraction is written
+    trace: dict | None = field(default=None, repr=False)
+    video_frames: Any = field(default=None, repr=False)
+    local_call_ms: Any = field(default=None, repr=False)
 
     @classmethod
     def from_json(cls, d: Any, where: str = "result", prefix: str = "") -> TrialResult:
@@ -315,3 +326,17 @@ def json_keys(res: Mapping[str, Any]) -> set[str]:
     """The keys the typed result writes for the result object ``res`` (after a round trip
     through :class:`EvalResult`); equal to ``set(res)`` for a result of this version."""
     return set(EvalResult.from_json(dict(res)).to_json())
+
+
+def json_default(o: Any) -> Any:
+    """``json.dumps``'s ``default`` for a result in memory: a :class:`TrialResult` as its JSON
+    object, numpy scalars and arrays as numbers and lists."""
+    import numpy as np
+
+    if isinstance(o, TrialResult):
+        return o.to_json()
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")

@@ -46,8 +46,9 @@ authority), ``local`` (its call / clip counts), ``local_latency_ms`` (``p50`` / 
 wall time of its calls inside the rollout, ms, pooled over trials) and ``local_fallback_trials``.
 A force-policy trial whose local policy never produced a valid output is scored as a failure of
 the method: every stage 0 and ``success`` False, with ``stages_measured`` and the reason in
-``local_fallback``. ``trace=True`` keeps a 50 Hz trace per trial (``t``, ``wrench``,
-``tcp_pose``, ``authority``) under the key ``trace`` of each trial. Every result also has
+``local_fallback``. Each trial is a :class:`~fp_adapter.evaluation.results.TrialResult`, the
+typed result every consumer shares (the JSON keys are its fields); ``trace=True`` keeps a 50 Hz
+trace per trial (``t``, ``wrench``, ``tcp_pose``, ``authority``) in its ``trace``. Every result also has
 ``free_space_engagements`` (engagements of force control without contact,
 :mod:`fp_adapter.runtime.free_space`, summed; per trial also ``engaged_without_contact_s``),
 ``controller_limits`` (the impedance, max contact wrench and force-axis speed cap commanded, with
@@ -73,6 +74,7 @@ from typing import Any
 
 import numpy as np
 
+from fp_adapter.evaluation.results import TrialResult
 from fp_adapter.methods import RUN_METHODS
 from fp_adapter.runtime.contact_limits import ContactLimits
 from fp_adapter.runtime.controller_types import CommandRejected, ControllerFault
@@ -263,13 +265,11 @@ class PrivilegedFeed:
 
 
 def resolve_task(name: str, pm=None) -> str:
-    """The registered task name for ``name`` (``flip`` -> ``push-and-flip``): the tasks'
-    one resolver (``fp_adapter_sims.tasks.resolve_task_name``, reached through the built-in plug-in)
-    over the plug-in registry's tasks."""
-    from fp_adapter.plugins.builtin import resolve_task_name
-    from fp_adapter.plugins.manager import registrations
+    """The registered task name for ``name`` (``flip`` -> ``push-and-flip``): the tasks' one
+    resolver, :func:`fp_adapter.plugins.manager.resolve_task_name`."""
+    from fp_adapter.plugins.manager import resolve_task_name
 
-    return resolve_task_name(name, registrations("tasks", pm))
+    return resolve_task_name(name, pm)
 
 
 def make_robot(config: RolloutConfig, pm=None, robot: str = "sim", **options: Any) -> Any:
@@ -345,12 +345,13 @@ class _Trace:
 
 def run_trial(policy: Any, robot: Any, seed: int, config: RolloutConfig,
               feed: PrivilegedFeed | None = None, local: Any = None,
-              on_step: Callable[[Any, Any, Any], None] | None = None) -> dict:
+              on_step: Callable[[Any, Any, Any], None] | None = None) -> TrialResult:
     """One episode of ``policy`` (a scheduler ``GlobalPolicy``) with the optional ``local``
     policy (a scheduler ``LocalPolicy``, method ``force-policy``) on ``robot``, a
-    :class:`~fp_adapter.runtime.robot_interface.RobotInterface`; returns the trial's figures (see the
-    module docstring). ``on_step(robot, reading, scheduled_command)`` is called at every 50 Hz
-    execution step (video capture, probes).
+    :class:`~fp_adapter.runtime.robot_interface.RobotInterface`; returns the trial's figures, a
+    :class:`~fp_adapter.evaluation.results.TrialResult` (keys: the module docstring).
+    ``on_step(robot, reading, scheduled_command)`` is called at every 50 Hz execution step
+    (video capture, probes).
 
     The loop uses the robot's interface only. A robot with an evaluator side channel
     (:func:`~fp_adapter.runtime.robot_interface.evaluator_of`; a simulator) starts the episode with
@@ -468,48 +469,47 @@ def run_trial(policy: Any, robot: Any, seed: int, config: RolloutConfig,
         if feed is not None:
             feed.robot = None
     stats = dict(sched.stats)
-    res = {
-        "seed": int(seed),
-        "stages": {} if ev is None else ev.scores(),
-        "success": None if ev is None else bool(ev.success()),
-        "sim_s": round(float(r.t - t0), 3),
-        "wall_s": round(time.perf_counter() - wall0, 3),
-        "max_contact_force_n": round(max_force, 3),
-        "free_space_engagements": free_space_engagements(steps_t, steps_engaged, steps_f),
-        "engaged_without_contact_s": round(engaged_without_contact_s(steps_t, steps_engaged,
-                                                                     steps_f), 3),
-        "controller_limits": {**limits.to_json(), "source": limits_source,
-                              **({"overridden": sorted(config.controller_limits)}
-                                 if limits_source == "override" else {})},
-        **({} if ev is None else ev.metrics()),
-        "controller_fault": fault,
-        "stop_reason": stop_reason,
-        "command_rejections": rejections,
-        "fault_messages": ([fault] if fault else []) + ([stop_reason] if stop_reason else [])
+    extras = {} if ev is None else ev.extras()
+    res = TrialResult(
+        seed=int(seed),
+        stages={} if ev is None else ev.scores(),
+        success=None if ev is None else bool(ev.success()),
+        sim_s=round(float(r.t - t0), 3),
+        wall_s=round(time.perf_counter() - wall0, 3),
+        max_contact_force_n=round(max_force, 3),
+        free_space_engagements=free_space_engagements(steps_t, steps_engaged, steps_f),
+        engaged_without_contact_s=round(engaged_without_contact_s(steps_t, steps_engaged,
+                                                                  steps_f), 3),
+        controller_limits={**limits.to_json(), "source": limits_source,
+                           **({"overridden": sorted(config.controller_limits)}
+                              if limits_source == "override" else {})},
+        metrics={} if ev is None else ev.metrics(),
+        controller_fault=fault,
+        stop_reason=stop_reason,
+        command_rejections=rejections,
+        fault_messages=([fault] if fault else []) + ([stop_reason] if stop_reason else [])
         + messages,
-        "scheduler": stats,
-        "global_inference_failures": int(stats["global_failed"] + stats["global_late"]),
-        "local_inference_errors": int(stats["local_failed"]),
-        "inference_calls": len(timed.durations),
-        "inference_s_mean": round(float(np.mean(timed.durations)), 5) if timed.durations else None,
-    }
-    if ev is not None:
-        res.update(ev.extras())
-    if threaded:
-        res["control_loop"] = loop_timing(np.asarray(tick_wall), missed0,
-                                          getattr(robot, "missed_ticks", None),
-                                          np.asarray(tick_cpu))
+        scheduler=stats,
+        global_inference_failures=int(stats["global_failed"] + stats["global_late"]),
+        local_inference_errors=int(stats["local_failed"]),
+        inference_calls=len(timed.durations),
+        inference_s_mean=(round(float(np.mean(timed.durations)), 5) if timed.durations
+                          else None),
+        disturbance_window=extras.get("disturbance_window"),
+        disturbed="disturbance_window" in extras,
+        control_loop=loop_timing(np.asarray(tick_wall), missed0,
+                                 getattr(robot, "missed_ticks", None),
+                                 np.asarray(tick_cpu)) if threaded else None,
+        trace=None if trace is None else trace.arrays())
     if local is not None:
-        res["local_authority_fraction"] = round(local_steps / max(steps, 1), 4)
-        res["local"] = {key: int(getattr(local, key)) for key in
-                        ("calls", "vision_updates", "wrench_clips") if hasattr(local, key)}
+        res.local_authority_fraction = round(local_steps / max(steps, 1), 4)
+        res.local = {key: int(getattr(local, key)) for key in
+                     ("calls", "vision_updates", "wrench_clips") if hasattr(local, key)}
         ms = 1e3 * np.asarray(timed_local.durations, float)
-        res["local_latency_ms"] = _quantiles_ms(ms)
-        res["local_call_ms"] = ms  # raw, pooled and dropped by summarize()
+        res.local_latency_ms = _quantiles_ms(ms)
+        res.local_call_ms = ms  # raw, pooled and dropped by summarize()
         if stats["local_valid"] == 0:
             _score_as_method_failure(res, sched)
-    if trace is not None:
-        res["trace"] = trace.arrays()
     return res
 
 
@@ -544,35 +544,31 @@ def _quantiles_ms(ms: np.ndarray) -> dict:
             "p95": round(float(np.percentile(ms, 95)), 3), "calls": int(ms.size)}
 
 
-def _score_as_method_failure(res: dict, sched: Scheduler) -> None:
+def _score_as_method_failure(res: TrialResult, sched: Scheduler) -> None:
     """A force-policy trial whose local policy never produced a valid output ran the global
     policy alone: it is scored as a failure of the method (every stage 0, ``success`` False),
     with the stages the robot reached kept under ``stages_measured`` and the reason under
     ``local_fallback``."""
     last = next((e[2] for e in reversed(sched.events) if e[2].startswith("local ")), "no call")
-    res["local_fallback"] = (f"the local policy produced no valid output in "
-                             f"{sched.stats['local_launched']} calls (last: {last}): the global "
-                             f"policy ran alone, scored as a failure of force-policy")
-    res["stages_measured"] = res["stages"]
-    res["stages"] = dict.fromkeys(res["stages"], 0.0)
-    res["success"] = False
+    res.local_fallback = (f"the local policy produced no valid output in "
+                          f"{sched.stats['local_launched']} calls (last: {last}): the global "
+                          f"policy ran alone, scored as a failure of force-policy")
+    res.stages_measured = res.stages
+    res.stages = dict.fromkeys(res.stages, 0.0)
+    res.success = False
 
 
-def summarize(trials: list[dict], config: RolloutConfig, policy: str = "",
+def summarize(trials: list[TrialResult], config: RolloutConfig, policy: str = "",
               privileged: bool = False, stage_names: tuple[str, ...] = ()) -> dict:
-    """The result object of a set of trials (keys in the module docstring)."""
-    names = stage_names or tuple(trials[0]["stages"])
-    stages = {n: round(float(np.mean([tr["stages"][n] for tr in trials])), 4) for n in names}
-    skip = ("seed", "sim_s", "wall_s", "max_contact_force_n", "command_rejections",
-            "inference_calls", "inference_s_mean", "local_authority_fraction",
-            "global_inference_failures", "local_inference_errors",
-            "free_space_engagements")
-    metric_keys = list(dict.fromkeys(
-        k for tr in trials for k, v in tr.items()
-        if k not in skip and isinstance(v, (int, float)) and not isinstance(v, bool)))
-    sched_faults = {k: int(sum(tr["scheduler"].get(k, 0) for tr in trials))
+    """The result object of a set of trials (keys in the module docstring; ``per_trial`` holds
+    the :class:`~fp_adapter.evaluation.results.TrialResult` objects, their ``local_call_ms``
+    pooled into ``local_latency_ms`` and dropped)."""
+    names = stage_names or tuple(trials[0].stages)
+    stages = {n: round(float(np.mean([tr.stages[n] for tr in trials])), 4) for n in names}
+    metric_keys = list(dict.fromkeys(k for tr in trials for k in tr.metrics))
+    sched_faults = {k: int(sum(tr.scheduler.get(k, 0) for tr in trials))
                     for k in _SCHED_FAULT_KEYS}
-    lat = [tr["inference_s_mean"] for tr in trials if tr["inference_s_mean"] is not None]
+    lat = [tr.inference_s_mean for tr in trials if tr.inference_s_mean is not None]
     out = {
         "task": config.task,
         "backend": config.backend,
@@ -584,46 +580,52 @@ def summarize(trials: list[dict], config: RolloutConfig, policy: str = "",
         "seed": config.seed,
         "stages": stages,
         "final": stages[names[-1]] if names else None,
-        "success_rate": round(float(np.mean([tr["success"] for tr in trials])), 4),
+        "success_rate": round(float(np.mean([bool(tr.success) for tr in trials])), 4),
     }
+    engaged = [tr.engaged_without_contact_s for tr in trials
+               if tr.engaged_without_contact_s is not None]
+    if engaged:
+        out["engaged_without_contact_s"] = round(float(np.mean(engaged)), 3)
     for k in metric_keys:  # a metric some trials lack (e.g. never scraped) averages the others
-        out[k] = round(float(np.mean([tr[k] for tr in trials if k in tr])), 3)
+        out[k] = round(float(np.mean([tr.metrics[k] for tr in trials if k in tr.metrics])), 3)
     out.update({
-        "max_contact_force_n": round(max(tr["max_contact_force_n"] for tr in trials), 3),
-        "faults": int(sum((tr["controller_fault"] is not None) + tr["command_rejections"]
+        "max_contact_force_n": round(max(tr.max_contact_force_n for tr in trials), 3),
+        "faults": int(sum((tr.controller_fault is not None) + tr.command_rejections
                           for tr in trials)),
         "scheduler_faults": sched_faults,
-        "global_inference_failures": int(sum(tr.get("global_inference_failures", 0)
+        "global_inference_failures": int(sum(tr.global_inference_failures or 0
                                              for tr in trials)),
-        "local_inference_errors": int(sum(tr.get("local_inference_errors", 0) for tr in trials)),
-        "policy_stops": int(sum(tr.get("stop_reason") is not None for tr in trials)),
+        "local_inference_errors": int(sum(tr.local_inference_errors or 0 for tr in trials)),
+        "policy_stops": int(sum(tr.stop_reason is not None for tr in trials)),
         **_limits_and_router(trials, config),
         "inference_s_mean": round(float(np.mean(lat)), 5) if lat else None,
         "latency": "measured" if config.latency_s is None else config.latency_s,
-        "sim_s": round(sum(tr["sim_s"] for tr in trials), 3),
-        "wall_s": round(sum(tr["wall_s"] for tr in trials), 3),
+        "sim_s": round(sum(tr.sim_s for tr in trials), 3),
+        "wall_s": round(sum(tr.wall_s for tr in trials), 3),
         "per_trial": trials,
         "note": METHOD_NOTES[config.method],
     })
-    if "local_authority_fraction" in trials[0]:
+    if trials[0].local_authority_fraction is not None:
         out["local_authority_fraction"] = round(float(np.mean(
-            [tr["local_authority_fraction"] for tr in trials])), 4)
-        out["local_wrench_clips"] = int(sum(tr["local"].get("wrench_clips", 0) for tr in trials))
-        out["local_fallback_trials"] = int(sum("local_fallback" in tr for tr in trials))
-        raw = [np.asarray(tr.pop("local_call_ms"), float) for tr in trials if "local_call_ms" in tr]
+            [tr.local_authority_fraction for tr in trials])), 4)
+        out["local_wrench_clips"] = int(sum(tr.local.get("wrench_clips", 0) for tr in trials))
+        out["local_fallback_trials"] = int(sum(tr.local_fallback is not None for tr in trials))
+        raw = [np.asarray(tr.local_call_ms, float) for tr in trials if tr.local_call_ms is not None]
+        for tr in trials:
+            tr.local_call_ms = None
         if raw:
             out["local_latency_ms"] = _quantiles_ms(np.concatenate(raw))
     return out
 
 
-def _limits_and_router(trials: list[dict], config: RolloutConfig) -> dict:
+def _limits_and_router(trials: list[TrialResult], config: RolloutConfig) -> dict:
     """``free_space_engagements`` (summed), ``controller_limits`` (one for all trials), ``router``
     and ``contact_gate_n``; the first two only when every trial records them."""
     out: dict = {}
-    if all("free_space_engagements" in tr for tr in trials):
-        out["free_space_engagements"] = int(sum(tr["free_space_engagements"] for tr in trials))
-    if all("controller_limits" in tr for tr in trials):
-        lims = [tr["controller_limits"] for tr in trials]
+    if all(tr.free_space_engagements is not None for tr in trials):
+        out["free_space_engagements"] = int(sum(tr.free_space_engagements for tr in trials))
+    if all(tr.controller_limits is not None for tr in trials):
+        lims = [tr.controller_limits for tr in trials]
         if any(x != lims[0] for x in lims):
             raise ValueError(f"trials of one result commanded different controller limits: "
                              f"{lims[0]} and {next(x for x in lims if x != lims[0])}")
@@ -637,7 +639,7 @@ def _limits_and_router(trials: list[dict], config: RolloutConfig) -> dict:
 
 def evaluate(policy: Any, config: RolloutConfig, env: Any = None, feed: PrivilegedFeed | None = None,
              policy_name: str = "", privileged: bool = False,
-             on_trial: Callable[[int, dict], None] | None = None, pm=None,
+             on_trial: Callable[[int, TrialResult], None] | None = None, pm=None,
              local: Any = None, robot: Any = None) -> dict:
     """Run ``config.trials`` trials of ``policy`` (with the ``local`` policy for method
     ``force-policy``) and :func:`summarize` them. ``robot``: a robot with an evaluator to reuse,

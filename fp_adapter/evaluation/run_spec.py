@@ -34,7 +34,7 @@ from fp_adapter.evaluation.rollout import (
     RolloutConfig,
     check_limit_overrides,
     first_observation,
-    make_env,
+    make_robot,
     resolve_task,
 )
 from fp_adapter.methods import RUN_METHODS
@@ -52,6 +52,7 @@ from fp_adapter.plugins.manager import (
     make_plugin_manager,
     registrations,
 )
+from fp_adapter.runtime.disturbance import Disturbance
 from fp_adapter.runtime.router import DEFAULT_ROUTER, router_config
 
 __all__ = ["RunSpec", "Run", "build_run", "build_policy", "default_method", "REFERENCE_POLICIES",
@@ -115,11 +116,12 @@ class RunSpec:
     ``local_latency_s``: injected inference latencies (s; None: measured). ``deadline_s``: the
     validation deadline of the first inference (s). ``image_size``: square renders (px; None:
     the policy's ``image_size``, else 128). ``max_seconds``: cap on simulated seconds per trial.
-    ``disturbance``: keyword arguments of ``fp_adapter_sims.env.Disturbance`` (an external push on the
-    arm), or None. ``demos``: demonstrations whose force band the evaluation reports. ``video``: an
-    annotated mp4 per trial. ``threads``: torch intra-op threads per worker. ``router`` /
-    ``contact_gate_n``: :func:`fp_adapter.runtime.router.router_config`. ``controller_limits``:
-    overrides of the task's :class:`~fp_adapter_sims.tasks.base.ContactLimits` fields, or None.
+    ``disturbance``: keyword arguments of :class:`~fp_adapter.runtime.disturbance.Disturbance` (an
+    external push on the arm), or None. ``demos``: demonstrations whose force band the evaluation
+    reports. ``video``: an annotated mp4 per trial. ``threads``: torch intra-op threads per worker.
+    ``router`` / ``contact_gate_n``: :func:`fp_adapter.runtime.router.router_config`.
+    ``controller_limits``: overrides of the task's
+    :class:`~fp_adapter.runtime.contact_limits.ContactLimits` fields, or None.
     """
 
     task: str = "push-and-flip"
@@ -175,8 +177,6 @@ class RunSpec:
         if self.image_size is not None and not 16 <= self.image_size <= 1024:
             raise ValueError(f"--image-size must be 16..1024 px, got {self.image_size!r}")
         if self.disturbance:
-            from fp_adapter_sims.env import Disturbance
-
             Disturbance(**self.disturbance)  # raises naming the bad field
         if self.executor == "ray":
             try:
@@ -424,9 +424,9 @@ def _phi_name(phi: dict) -> str | None:
 class Run:
     """A built run (:func:`build_run`): the global policy ``policy`` (its ``candidate``, found
     in ``plugin_info``'s file or among the installed policies), the ``local`` policy and its
-    checkpoint config, the rollout ``config``, the environment ``env`` (not reset; closed by
-    :meth:`close`), the ``robot`` trials run against (a ``SimRobot`` over ``env``: the Robot
-    protocol and its trial evaluator) and the ``feed`` of privileged state. ``label``: the name
+    checkpoint config, the rollout ``config``, the ``robot`` trials run against (the registered
+    ``sim`` robot, not yet started: the Robot protocol and its trial evaluator; closed by
+    :meth:`close`) and the ``feed`` of privileged state. ``label``: the name
     results are filed under (:func:`policy_label`)."""
 
     spec: RunSpec
@@ -441,9 +441,8 @@ class Run:
     local: Any
     local_config: dict | None
     config: RolloutConfig
-    env: Any
+    robot: Any
     label: str
-    robot: Any = None
 
     def rebuild_policy(self, seed: int) -> None:
         """(Re)build the global policy with ``seed`` in its context, paired with the local
@@ -481,7 +480,7 @@ class Run:
         return local_summary(str(self.spec.local), self.local_config)
 
     def close(self) -> None:
-        self.env.close()
+        self.robot.close()
 
     def __enter__(self) -> Run:
         return self
@@ -531,27 +530,8 @@ def build_run(spec: RunSpec, pm=None) -> Run:
     if local is not None and cameras is not None and local.camera not in cameras:
         cameras = (*cameras, local.camera)
     config = spec.rollout_config(task, size, cameras)
-    from fp_adapter.runtime.robot_interface import SimRobot
-
-    env = make_env(task, spec.backend, size, cameras, pm, spec.variant)
-    try:
-        if spec.video:
-            env.cameras = (*env.cameras, _video_camera())
-        if spec.disturbance:
-            from fp_adapter_sims.env import Disturbance
-
-            env.set_disturbance(Disturbance(**spec.disturbance))
-    except BaseException:
-        env.close()
-        raise
+    robot = make_robot(config, pm, disturbance=spec.disturbance or None,
+                       video_camera=(VIDEO_CAMERA, *VIDEO_SIZE) if spec.video else None)
     return Run(spec=spec, task=task, pm=pm, candidate=cand, module=module, plugin_info=info,
                feed=feed, context=ctx, policy=adapter, local=local, local_config=local_cfg,
-               config=config, env=env, label=policy_label(spec.policy, spec.policy_name),
-               robot=SimRobot(env))
-
-
-def _video_camera():
-    from fp_adapter_sims.env import default_cameras
-
-    cam = default_cameras(*VIDEO_SIZE)[0]
-    return dataclasses.replace(cam, name=VIDEO_CAMERA)
+               config=config, robot=robot, label=policy_label(spec.policy, spec.policy_name))

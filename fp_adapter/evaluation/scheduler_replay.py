@@ -196,12 +196,12 @@ def run_replay(mode: str = "dtw", backend: str = "pybullet", seed: int = 0,
     log = np.empty((n_ticks, 15))  # t, p_meas(3), v_meas(3), f_meas(3), p_cmd(3), tick cpu, wall
     be = ctl = model = robot = None
     if backend == "pybullet":
+        from fp_adapter.plugins.manager import make_from_registry
         from fp_adapter.runtime.hybrid_controller import HybridForcePositionController
         from fp_adapter.runtime.robot_model import RobotModel
         from fp_adapter.spatial import quat_to_matrix
-        from fp_adapter_sims.scenes import make_backend
 
-        be = make_backend("pybullet", ft_noise=(0.0, 0.0), seed=seed)
+        be = make_from_registry("backends", "pybullet", ft_noise=(0.0, 0.0), seed=seed)
         model = RobotModel(be.urdf, *be.tool.tcp_in_flange())
         ctl = HybridForcePositionController(model)
         q0 = model.ik(start[:3], quat_to_matrix(start[3:]), np.array(be.config.q0))

@@ -285,8 +285,8 @@ def candidate_entry(epoch: int, res: dict, wall_s: float) -> dict[str, Any]:
     names = list(res["stage_names"])
     if not trials or not names:
         raise ValueError(f"epoch {epoch}: the evaluation returned no trials or no stages")
-    final = sum(float(tr["stages"][names[-1]]) for tr in trials) / len(trials)
-    mean_stages = sum(sum(float(tr["stages"][n]) for n in names) for tr in trials) / len(trials)
+    final = sum(float(tr.stages[names[-1]]) for tr in trials) / len(trials)
+    mean_stages = sum(sum(float(tr.stages[n]) for n in names) for tr in trials) / len(trials)
     return {"epoch": int(epoch), "final": round(final, 6), "mean_stages": round(mean_stages, 6),
             "stages": {n: float(v) for n, v in res["stages"].items()},
             "faults": int(res["faults"]),
@@ -378,7 +378,7 @@ def select_checkpoint(out_dir: str | os.PathLike, spec: SelectionSpec, epochs: i
             bar = tqdm(total=spec.trials, desc=f"select epoch {e}/{epochs}", unit="trial",
                        file=sys.stderr)
 
-        def on_trial(r: dict, bar=bar) -> None:
+        def on_trial(r, bar=bar) -> None:
             if bar is not None:
                 bar.update(1)
 

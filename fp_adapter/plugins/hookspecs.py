@@ -59,19 +59,22 @@ def fp_register_backends(register):
     :class:`fp_adapter_sims.base.BackendConfig` (``tool``, ``ft_noise`` = (N, N*m) standard deviations,
     ``seed``, ``cameras``, ...). The backend steps physics at 1 kHz under joint torques (N*m) and
     reports readings in the project's conventions (s, m, ``[w, x, y, z]`` quaternions, wrench of
-    the robot on the environment about the TCP in world axes). The built-ins register ``pybullet``
-    and ``sapien``. All implementations are called; returns ``None``.
+    the robot on the environment about the TCP in world axes). The simulator's plug-in
+    registers ``pybullet`` and ``sapien``. All implementations are called; returns ``None``.
     """
 
 
 @hookspec
 def fp_register_tasks(register):
-    """Register tasks: ``register(name, task_class, description="")``.
+    """Register tasks: ``register(name, task_class, description="", aliases=())``.
 
-    ``task_class`` is a subclass of :class:`fp_adapter_sims.tasks.base.Task` constructible without
+    ``task_class`` is a subclass of ``fp_adapter_sims.tasks.base.Task`` constructible without
     arguments (``reset(seed)``-style layouts, stage flags with accumulated half credit, privileged
-    state for metrics; lengths in m, forces in N, times in s). The built-ins register every entry of
-    ``fp_adapter_sims.tasks.TASKS``. All implementations are called; returns ``None``.
+    state for metrics; lengths in m, forces in N, times in s), checked by name against
+    ``fp_adapter.plugins.manager.TASK_MEMBERS``. ``aliases``: other names of the task (``flip``),
+    accepted wherever a task name is. The simulator's plug-in (``fp_adapter_sims.plugin``)
+    registers every entry of ``fp_adapter_sims.tasks.TASKS``. All implementations are called;
+    returns ``None``.
     """
 
 
@@ -87,9 +90,9 @@ def fp_register_robots(register):
     rad/s), mirroring the Flexiv RDK motion-force mode, and whose ``read()`` returns the TCP pose,
     twist (m/s, rad/s, world axes) and the F/T wrench (robot on environment, about the TCP, world
     axes, gravity-compensated) with its time stamp (s). ``fp_adapter.evaluation.rollout.run_trial``
-    drives any registered robot. The built-ins register ``sim`` (a simulated task, with its
-    evaluator) and ``socket`` (a robot in another process over ``fp_adapter.runtime.robot_wire``). All
-    implementations are called; returns ``None``.
+    drives any registered robot. The simulator's plug-in registers ``sim`` (a simulated task,
+    with its evaluator), the built-in plug-in ``socket`` (a robot in another process over
+    ``fp_adapter.runtime.robot_wire``). All implementations are called; returns ``None``.
     """
 
 

@@ -2,7 +2,10 @@
 
 Plug-ins come from three places (in this order):
 
-* **built-ins**: the modules of :data:`BUILTIN_PLUGINS`, registered under their module name;
+* **built-ins**: the modules of :data:`BUILTIN_PLUGINS`, registered under their module name, and
+  the entry points of fp_adapter's own distribution (:data:`OWN_DISTRIBUTION`), registered under
+  the entry point's name: the simulator, ``fp_adapter_sims``, is one, so that fp_adapter never
+  imports it;
 * **entry points** of the group :data:`ENTRY_POINT_GROUP` (``"fp_adapter"``) of installed
   distributions, registered under the entry point's name (``[project.entry-points.fp_adapter]``
   in a plug-in's ``pyproject.toml``; ``fp-adapter wrap FILE --save-plugin DIR`` writes one);
@@ -11,8 +14,9 @@ Plug-ins come from three places (in this order):
 
 Environment variables:
 
-* ``FP_ADAPTER_DISABLE_PLUGIN_AUTOLOAD=1`` (:data:`ENV_DISABLE_AUTOLOAD`): skip entry points and
-  :data:`ENV_PLUGINS` (built-ins and files given explicitly still load);
+* ``FP_ADAPTER_DISABLE_PLUGIN_AUTOLOAD=1`` (:data:`ENV_DISABLE_AUTOLOAD`): skip other
+  distributions' entry points and :data:`ENV_PLUGINS` (built-ins and files given explicitly still
+  load);
 * ``FP_ADAPTER_BLOCK_PLUGINS=name1,name2`` (:data:`ENV_BLOCK`): never register plug-ins of these
   names (entry-point names, built-in module names or file stems);
 * ``FP_ADAPTER_PLUGINS=/path/a.py:/path/b.py`` (:data:`ENV_PLUGINS`, ``os.pathsep``-separated):
@@ -68,12 +72,17 @@ __all__ = [
     "ENV_BLOCK",
     "ENV_PLUGINS",
     "REGISTER_HOOKS",
+    "OWN_DISTRIBUTION",
+    "TASK_MEMBERS",
+    "resolve_task_name",
 ]
 
 #: Modules holding the built-in hook implementations.
 BUILTIN_PLUGINS: tuple[str, ...] = ("fp_adapter.plugins.builtin", "fp_adapter.frames.power_source")
 
 ENTRY_POINT_GROUP = "fp_adapter"
+#: The distribution whose own entry points of :data:`ENTRY_POINT_GROUP` are built-ins.
+OWN_DISTRIBUTION = "fp-adapter"
 ENV_DISABLE_AUTOLOAD = "FP_ADAPTER_DISABLE_PLUGIN_AUTOLOAD"
 ENV_BLOCK = "FP_ADAPTER_BLOCK_PLUGINS"
 ENV_PLUGINS = "FP_ADAPTER_PLUGINS"
@@ -222,6 +231,16 @@ def _where(exc: BaseException, path: Path) -> str:
     return ""
 
 
+def _normalised(dist_name: str) -> str:
+    return "-".join(dist_name.replace("_", "-").replace(".", "-").lower().split("-"))
+
+
+def _is_own(ep: importlib.metadata.EntryPoint) -> bool:
+    """Whether ``ep`` belongs to fp_adapter's own distribution (:data:`OWN_DISTRIBUTION`)."""
+    name = getattr(getattr(ep, "dist", None), "name", None)
+    return name is not None and _normalised(name) == _normalised(OWN_DISTRIBUTION)
+
+
 def _load_builtins(pm: FPPluginManager) -> None:
     from fp_adapter import __version__
 
@@ -232,12 +251,17 @@ def _load_builtins(pm: FPPluginManager) -> None:
             raise PluginError(name, "import", f"{type(exc).__name__}: {exc}") from exc
         pm.add_plugin(mod, PluginInfo(name, "built-in", name, name, __version__,
                                       getattr(mod, "__file__", None)))
+    _load_entry_points(pm, own=True)
 
 
-def _load_entry_points(pm: FPPluginManager) -> None:
+def _load_entry_points(pm: FPPluginManager, own: bool = False) -> None:
+    """Register the entry points of :data:`ENTRY_POINT_GROUP`: fp_adapter's own distribution's
+    (``own``, as built-ins) or every other distribution's."""
     for ep in importlib.metadata.entry_points(group=ENTRY_POINT_GROUP):
-        if ep.name in pm.blocked_names:
+        if _is_own(ep) != own or ep.name in pm.blocked_names:
             continue
+        if own and ep.name in pm.info:
+            continue  # seen twice: two metadata copies of fp_adapter's own distribution
         dist = getattr(ep, "dist", None)
         dist_name = getattr(dist, "name", None) if dist is not None else None
         version = getattr(dist, "version", None) if dist is not None else None
@@ -248,8 +272,8 @@ def _load_entry_points(pm: FPPluginManager) -> None:
             raise PluginError(source, "import", f"{type(exc).__name__}: {exc}") from exc
         mod = obj.__name__ if isinstance(obj, ModuleType) else getattr(obj, "__module__", ep.value)
         path = getattr(obj, "__file__", None) or getattr(sys.modules.get(mod), "__file__", None)
-        pm.add_plugin(obj, PluginInfo(ep.name, "entry point", mod, source, version, path,
-                                      dist_name))
+        pm.add_plugin(obj, PluginInfo(ep.name, "built-in" if own else "entry point", mod, source,
+                                      version, path, dist_name))
 
 
 def _module_name_for(path: Path) -> str:
@@ -360,13 +384,25 @@ def _check_name(name: Any, source: str, hook: str) -> str:
     return name
 
 
+#: What a registered task class has (the interface of ``fp_adapter_sims.tasks.base.Task``, which a
+#: task usually subclasses; checked by name so that fp_adapter never imports the simulator).
+TASK_MEMBERS: tuple[str, ...] = (
+    "stages", "half_credit", "tool", "duration_s", "force_band_n", "variants", "contact_limits",
+    "power_source_prior", "set_variant", "sample", "build", "start_pose", "update_stages",
+    "gt_frame", "privileged", "phase", "metrics", "reset_tracker")
+
+
 def _check_factory(kind: str, factory: Any, name: str, source: str, hook: str) -> None:
     if kind == "tasks":
-        from fp_adapter_sims.tasks.base import Task
-
-        if not (isinstance(factory, type) and issubclass(factory, Task)):
-            raise PluginError(source, hook, f"register({name!r}, ...): expected a subclass of "
-                                            f"fp_adapter_sims.tasks.base.Task, got {factory!r}")
+        if not isinstance(factory, type):
+            raise PluginError(source, hook, f"register({name!r}, ...): expected a task class "
+                                            f"(a subclass of fp_adapter_sims.tasks.base.Task), got "
+                                            f"{factory!r}")
+        missing = [m for m in TASK_MEMBERS if not hasattr(factory, m)]
+        if missing:
+            raise PluginError(source, hook, f"register({name!r}, ...): {factory.__name__} is not "
+                                            f"a task class (a subclass of fp_adapter_sims.tasks."
+                                            f"base.Task): it has no {', '.join(missing)}")
         return
     if not callable(factory):
         raise PluginError(source, hook, f"register({name!r}, ...): factory is not callable "
@@ -391,6 +427,28 @@ def registrations(kind: str, pm: pluggy.PluginManager | None = None,
     return out
 
 
+def resolve_task_name(name: str, pm: pluggy.PluginManager | None = None) -> str:
+    """The registered name of task ``name``: the name itself or an alias (``register(...,
+    aliases=(...))``; ``flip`` is ``push-and-flip``'s). The one resolver of every command that takes
+    a task, so an alias works everywhere or nowhere. Raises ``ValueError`` naming the unknown name
+    and listing every accepted one."""
+    if not isinstance(name, str):
+        raise ValueError(f"task name must be a str, got {type(name).__name__}")
+    regs = registrations("tasks", pm)
+    if name in regs:
+        return name
+    aliases = {a: n for n, reg in regs.items() for a in reg.extra.get("aliases", ())}
+    if name in aliases:
+        return aliases[name]
+    if not regs:
+        raise ValueError(f"unknown task {name!r}: no tasks are registered (the simulator registers "
+                         f"them as an entry point of the {OWN_DISTRIBUTION} distribution: is it "
+                         f"installed, e.g. pip install -e ., and not blocked by {ENV_BLOCK}?)")
+    listed = [f"{a} (= {c})" for a, c in sorted(aliases.items())]
+    raise ValueError(f"unknown task {name!r}; tasks are {', '.join(sorted(regs))}"
+                     + (f"; aliases {', '.join(listed)}" if listed else ""))
+
+
 def _call_register_impl(kind: str, hook: str, impl, source: str,
                         seen: dict[str, Registration]) -> dict[str, Registration]:
     got: dict[str, Registration] = {}
@@ -399,11 +457,19 @@ def _call_register_impl(kind: str, hook: str, impl, source: str,
         """Record one entry (the ``register`` handed to a registration hook)."""
         name = _check_name(name, source, hook)
         _check_factory(kind, factory, name, source, hook)
-        allowed = {"privileged"} if kind == "global_policies" else set()
+        allowed = {"global_policies": {"privileged"}, "tasks": {"aliases"}}.get(kind, set())
         unknown = set(extra) - allowed
         if unknown:
             raise PluginError(source, hook, f"register({name!r}, ...): unknown keyword(s) "
                                             f"{sorted(unknown)}")
+        if "aliases" in extra:
+            aliases = extra["aliases"]
+            if isinstance(aliases, str) or not all(
+                    isinstance(a, str) and a.strip() and not any(c.isspace() for c in a)
+                    for a in aliases):
+                raise PluginError(source, hook, f"register({name!r}, ...): aliases must be "
+                                                f"names without spaces, got {aliases!r}")
+            extra = {**extra, "aliases": tuple(aliases)}
         if not isinstance(description, str):
             raise PluginError(source, hook, f"register({name!r}, ...): description must be a "
                                             f"string")
@@ -431,29 +497,50 @@ def _call_register_impl(kind: str, hook: str, impl, source: str,
     return got
 
 
+def _command_tree(group, prefix: str = "") -> dict[str, Any]:
+    """Every command under the click ``group`` by its full name (``"bench dtw"``)."""
+    out: dict[str, Any] = {}
+    for name, cmd in group.commands.items():
+        out[prefix + name] = cmd
+        if hasattr(cmd, "commands"):
+            out.update(_command_tree(cmd, f"{prefix}{name} "))
+    return out
+
+
+def _restore_commands(group, tree: dict[str, Any], prefix: str = "") -> None:
+    """Put back the commands of ``group`` (and its subgroups) as ``tree`` (:func:`_command_tree`)
+    had them."""
+    group.commands.clear()
+    group.commands.update({n[len(prefix):]: c for n, c in tree.items()
+                           if n.startswith(prefix) and " " not in n[len(prefix):]})
+    for name, cmd in group.commands.items():
+        if hasattr(cmd, "commands"):
+            _restore_commands(cmd, tree, f"{prefix}{name} ")
+
+
 def register_plugin_commands(cli, pm: pluggy.PluginManager | None = None) -> list[str]:
     """Let every ``fp_register_commands`` implementation add commands to the click group
-    ``cli``; returns the names added. Replacing an existing command is an error."""
+    ``cli`` or to its subgroups (``cli.commands["bench"]``); returns the full names added
+    (``"collect"``, ``"bench controller"``). Replacing an existing command is an error."""
     pm = get_plugin_manager() if pm is None else pm
     added: list[str] = []
     for impl in pm.hook.fp_register_commands.get_hookimpls():
         source = plugin_source(pm, impl.plugin_name)
-        before = dict(cli.commands)
+        before = _command_tree(cli)
         try:
             res = impl.function(**{a: cli for a in impl.argnames if a == "cli"})
         except Exception as exc:
-            cli.commands.clear()
-            cli.commands.update(before)
+            _restore_commands(cli, before)
             raise PluginError(source, "fp_register_commands",
                               f"raised {type(exc).__name__}: {exc}") from exc
-        clash = [n for n, c in cli.commands.items() if n in before and before[n] is not c]
+        after = _command_tree(cli)
+        clash = [n for n, c in after.items() if n in before and before[n] is not c]
         if clash or res is not None:
-            cli.commands.clear()
-            cli.commands.update(before)
+            _restore_commands(cli, before)
             problem = (f"replaces the existing command(s) {', '.join(sorted(clash))}" if clash
                        else f"returned {type(res).__name__}; add commands to cli and return None")
             raise PluginError(source, "fp_register_commands", problem)
-        added += [n for n in cli.commands if n not in before]
+        added += [n for n in after if n not in before]
     return added
 
 

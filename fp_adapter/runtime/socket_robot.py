@@ -10,8 +10,8 @@ the server (stepped mode: the server runs one tick on request; realtime mode: th
 over a second connection, so that an inference thread asking for one never holds up the 1 kHz
 channel. It has no evaluator: a trial on it is not scored.
 
-``fp_adapter_sims.robot_server`` is such a server (a simulated task); :func:`spawn_sim_server` starts it
-in a child process. The robot is registered as ``socket`` (hook ``fp_register_robots``, in
+``fp_adapter_sims.robot_server`` is such a server (a simulated task; its ``spawn_sim_server`` starts
+it in a child process). The robot is registered as ``socket`` (hook ``fp_register_robots``, in
 ``fp_adapter.plugins.builtin``); its options are ``host``, ``port``, ``seed`` (the layout seed of
 the server's episode; None: keep the server's current one) and ``timeout_s``.
 
@@ -21,13 +21,9 @@ the environment about the TCP in world axes.
 
 from __future__ import annotations
 
-import os
 import socket
-import subprocess
-import sys
 import threading
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
@@ -35,7 +31,7 @@ from fp_adapter.runtime.controller_types import CommandRejected, ControllerFault
 from fp_adapter.runtime.robot_interface import RobotReading
 from fp_adapter.runtime.robot_wire import Message, WireError, command_arrays, recv_message, send_message
 
-__all__ = ["SocketRobot", "RemoteFault", "spawn_sim_server", "ServerProcess"]
+__all__ = ["SocketRobot", "RemoteFault"]
 
 
 @dataclass(frozen=True)
@@ -151,58 +147,3 @@ class SocketRobot:
     def _call(self, sock: socket.socket, msg: Message, kind: str) -> Message:
         send_message(sock, msg)
         return self._expect(recv_message(sock), kind)
-
-
-@dataclass
-class ServerProcess:
-    """A running ``fp_adapter_sims.robot_server`` child: its ``port`` and process; :meth:`stop` ends
-    it."""
-
-    port: int
-    proc: subprocess.Popen
-
-    def stop(self, timeout_s: float = 5.0) -> None:
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-
-    def __enter__(self) -> ServerProcess:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.stop()
-
-
-def spawn_sim_server(task: str = "push-and-flip", mode: str = "stepped", image_size: int = 32,
-                     cameras: tuple[str, ...] = ("global",), backend: str = "pybullet",
-                     render: bool = True, startup_timeout_s: float = 60.0) -> ServerProcess:
-    """Start ``python -m fp_adapter_sims.robot_server`` (this interpreter, whose install provides
-    ``fp_adapter_sims``; this checkout first on ``PYTHONPATH``) on a free loopback port; returns
-    once it listens."""
-    root = Path(__file__).resolve().parents[2]
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join(
-        [str(root), *filter(None, [os.environ.get("PYTHONPATH")])])}
-    cmd = [sys.executable, "-m", "fp_adapter_sims.robot_server", "--task", task, "--mode", mode,
-           "--image-size", str(image_size), "--cameras", ",".join(cameras), "--backend", backend,
-           "--port", "0", *([] if render else ["--no-render"])]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env=env)
-    line = _readline(proc, startup_timeout_s)
-    if not line.startswith("LISTENING "):
-        proc.kill()
-        err = proc.stderr.read() if proc.stderr else ""
-        raise RuntimeError(f"fp_adapter_sims.robot_server did not start: {line!r} {err[-2000:]}")
-    return ServerProcess(int(line.split()[1]), proc)
-
-
-def _readline(proc: subprocess.Popen, timeout_s: float) -> str:
-    out: list[str] = []
-    th = threading.Thread(target=lambda: out.append(proc.stdout.readline()), daemon=True)
-    th.start()
-    th.join(timeout_s)
-    return out[0].strip() if out else f"(no line within {timeout_s} s)"
-
