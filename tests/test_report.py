@@ -356,3 +356,17 @@ def test_the_zero_force_ablation_is_its_own_row():
     assert [(g.policy, g.n) for g in groups] == [("foar-global", 4),
                                                  ("foar-global (zero force)", 2)]
     assert "| foar-global (zero force) |" in build_report([plain, ablated])
+
+
+def test_global_motion_runs_are_pooled_and_titled_apart_from_the_default_router():
+    """The router ``global-motion`` shares the default router's contact gate: its runs still get
+    rows of their own (docs/results/v7/global-motion-validation)."""
+    from pathlib import Path
+
+    d = Path(__file__).resolve().parents[1] / "docs" / "results" / "v7" / "global-motion-validation"
+    groups = group_results(load_results(d))
+    fp = [g for g in groups if g.method == "force-policy"]
+    assert sorted(g.global_motion for g in fp) == [False] * 4 + [True] * 4
+    assert {g.gate_n for g in fp} == {1.0}
+    text = build_report(load_results(d))
+    assert text.count("(contact gate 1 N) (global motion) |") >= 2

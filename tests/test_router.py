@@ -100,13 +100,18 @@ def test_contact_gate_blocks_engagement_without_contact_and_releases_on_loss():
 def test_named_routers():
     from fp_adapter.runtime.router import DEFAULT_CONTACT_GATE_N, DEFAULT_ROUTER, ROUTERS, router_config
 
-    assert ROUTERS == ("contact-gated", "paper") and DEFAULT_ROUTER == "contact-gated"
+    assert ROUTERS == ("contact-gated", "paper", "global-motion")
+    assert DEFAULT_ROUTER == "contact-gated"
     gated = router_config()
     assert gated.contact_gate_n == DEFAULT_CONTACT_GATE_N == 1.0 and gated.name == "contact-gated"
     assert router_config("contact-gated", 2.5).contact_gate_n == 2.5
     paper = router_config("paper", release_s=0.3)
     assert paper.contact_gate_n is None and paper.name == "paper" and paper.release_s == 0.3
     assert RouterConfig().name == "paper"  # the component alone is the paper's router
+    assert gated.motion == paper.motion == "local"
+    moving = router_config("global-motion", 2.0)
+    assert moving.motion == "global" and moving.contact_gate_n == 2.0
+    assert moving.name == "global-motion"
     with pytest.raises(ValueError, match="no contact gate"):
         router_config("paper", 1.0)
     with pytest.raises(ValueError, match="unknown router 'gated'"):
@@ -128,3 +133,17 @@ def test_gated_touch_down_engages_once_contact_has_lasted_engage_s():
     paper = Router(router_config("paper", engage_s=0.2, release_s=0.5))
     decs = [paper.update(ti, 0.9 * Z, contact_n=fi) for ti, fi in zip(t, f, strict=True)]
     assert next(d.t for d in decs if d.authority == LOCAL) == pytest.approx(0.2)  # in free space
+
+
+def test_a_global_motion_result_is_named_apart_from_the_default_router(tmp_path):
+    from fp_adapter.evaluation.eval_runs import result_name
+    from fp_adapter.evaluation.run_spec import RunSpec
+
+    ck = tmp_path / "ck"
+    ck.mkdir()
+    name = lambda **kw: result_name(RunSpec(policy="vision-global", local=str(ck), **kw),  # noqa: E731
+                                    "vision-global", "adaptive")
+    assert name() == "push-and-flip__pybullet__force-policy__vision-global"
+    assert name(router="global-motion") == name() + "__global-motion"
+    assert name(router="global-motion", contact_gate_n=2.0) == name() + "__global-motion__gate2N"
+    assert name(router="paper") == name() + "__paper-router"

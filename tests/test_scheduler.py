@@ -14,7 +14,7 @@ from fp_adapter.runtime.action_chunk import ActionChunk
 from fp_adapter.runtime.chunk_merging import MERGERS
 from fp_adapter.runtime.controller_types import MotionForceCommand
 from fp_adapter.runtime.policies import LocalAction
-from fp_adapter.runtime.router import RouterConfig
+from fp_adapter.runtime.router import RouterConfig, router_config
 from fp_adapter.runtime.runners import SimulatedRunner, ThreadedRunner
 from fp_adapter.runtime.scheduler import Scheduler, SchedulerConfig
 from fp_adapter.spatial import matrix_to_quat
@@ -320,6 +320,45 @@ def test_local_authority_hand_over_and_force_axes_reset():
     cmd_z = np.array([o.command.pose[2] for o in outs])
     assert abs(cmd_z[i_off] - meas[i_off][2]) < 0.5e-3
     assert abs(cmd_z[i_off] - cmd_z[i_off - 1]) < 0.5e-3
+
+
+def _local_span_x(motion: str) -> tuple[list, dict]:
+    """The hand-over run above with ``RouterConfig.motion``: the outputs under local authority
+    and the scheduler's counters."""
+    robot = Kinematic(np.r_[0.5, 0.0, 0.30, DOWN_Q], z_floor=0.295)
+    cfg = SchedulerConfig(dtw_time=1e-3, router=RouterConfig(engage_s=0.2, release_s=0.5,
+                                                             motion=motion))
+    sched = Scheduler(Descend(), ScriptedLocal(), config=cfg)
+    runner = SimulatedRunner(sched, global_latency=lambda i: 0.1, local_latency=lambda i: 0.01)
+    runner.reset()
+    outs = []
+    for k in range(4000):
+        t = k * 1e-3
+        out = sched.tick(t, robot.pose, robot.twist, robot.wrench)
+        runner.poll(t)
+        robot.apply(out.command)
+        outs.append(out)
+    return [o for o in outs if o.authority == "local"], dict(sched.stats)
+
+
+def test_global_motion_router_keeps_the_global_chunks_on_the_motion_axes():
+    """Under local authority the paper's router plays the local chunk (a 1 cm/s slide along x);
+    ``motion="global"`` keeps the global policy's (x held) and still takes the local policy's
+    frame, mask and wrench."""
+    local_outs, local_st = _local_span_x("local")
+    glob_outs, glob_st = _local_span_x("global")
+    assert len(glob_outs) == len(local_outs) > 1000  # the same hand-over times
+    slide = lambda outs: outs[-1].command.pose[0] - outs[0].command.pose[0]  # noqa: E731
+    assert slide(local_outs) > 0.01 and abs(slide(glob_outs)) < 1e-3
+    assert local_st["local_applied"] > 50 and glob_st["local_applied"] == 0
+    assert glob_st["global_applied"] > local_st["global_applied"]
+    for o in glob_outs:
+        assert o.command.force_axes == (False, False, True, False, False, False)
+        assert np.allclose(o.command.wrench, [0, 0, 5, 0, 0, 0])
+    assert RouterConfig(motion="global").name == "global-motion"
+    assert router_config("global-motion").contact_gate_n == 1.0
+    with pytest.raises(ValueError, match="motion must be one of"):
+        RouterConfig(motion="both")
 
 
 def test_unintended_contact_keeps_authority_global():

@@ -77,11 +77,14 @@ def _run_options(f):
             click.option("--demos", type=click.Path(exists=True, file_okay=False), default=None,
                          help="Demonstrations whose contact-force band the plots and "
                               "in_band_fraction use."),
-            click.option("--router", type=click.Choice(["contact-gated", "paper"]),
+            click.option("--router", type=click.Choice(["contact-gated", "paper", "global-motion"]),
                          default="contact-gated", show_default=True,
                          help="contact-gated: no force axes while the measured contact force is "
                               "below the gate (a departure from the paper, see "
-                              "docs/evaluation.md); paper: the mask alone (the ablation)."),
+                              "docs/evaluation.md); paper: the mask alone (the ablation); "
+                              "global-motion: contact-gated, and under local authority the "
+                              "global policy's chunks keep the motion axes (the local policy "
+                              "sets frame, mask and wrench)."),
             click.option("--contact-gate", "contact_gate_n",
                          type=click.FloatRange(0.0, 500.0, min_open=True), default=None,
                          help="Gate of the contact-gated router (N) [default: 1]."),

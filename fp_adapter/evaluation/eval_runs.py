@@ -65,7 +65,7 @@ from fp_adapter.evaluation.run_spec import (
     resolve_policy_file,
 )
 from fp_adapter.runtime.robot_interface import evaluator_of
-from fp_adapter.runtime.router import DEFAULT_CONTACT_GATE_N, DEFAULT_ROUTER, PAPER
+from fp_adapter.runtime.router import DEFAULT_CONTACT_GATE_N, DEFAULT_ROUTER, GLOBAL_MOTION, PAPER
 
 __all__ = [
     "EvalSpec",
@@ -108,7 +108,9 @@ def result_name(spec: RunSpec, policy: str, labels: str | None, local_phi: str |
         gate = getattr(spec, "contact_gate_n", None)
         if router == PAPER:
             parts.append("paper-router")
-        elif gate is not None and gate != DEFAULT_CONTACT_GATE_N:
+        elif router == GLOBAL_MOTION:
+            parts.append("global-motion")
+        if router != PAPER and gate is not None and gate != DEFAULT_CONTACT_GATE_N:
             parts.append(f"gate{gate:g}N")
     if getattr(spec, "controller_limits", None):
         parts.append("limits-override")

@@ -42,6 +42,7 @@ from scipy import stats
 
 from fp_adapter.evaluation.results import FLIP, EvalResult, is_zero_force
 from fp_adapter.methods import RUN_METHODS
+from fp_adapter.runtime.router import GLOBAL_MOTION
 
 __all__ = [
     "ci95",
@@ -163,6 +164,7 @@ class Group:
     trials: list[dict] = field(default_factory=list)
     runs: list[int] = field(default_factory=list)  # run ids (1-based input order)
     force_band_n: tuple[float, float] | None = None
+    global_motion: bool = False  # router "global-motion": pooled and titled apart
 
     @property
     def n(self) -> int:
@@ -222,7 +224,7 @@ def _group_key(r: Mapping[str, Any]) -> tuple:
     phi = _phi(r)
     return (r["task"], r["backend"], r["method"], _policy(r), r["privileged"], r["local_labels"],
             r["local_train_backend"], phi, r.get("contact_gate_n"), r["variant"],
-            json.dumps(r["disturbance"], sort_keys=True))
+            json.dumps(r["disturbance"], sort_keys=True), r.get("router") == GLOBAL_MOTION)
 
 
 def group_results(results: Sequence[Mapping[str, Any]]) -> list[Group]:
@@ -250,7 +252,8 @@ def group_results(results: Sequence[Mapping[str, Any]]) -> list[Group]:
                 phi=_phi(r),
                 gate_n=r.get("contact_gate_n"),
                 variant=r["variant"],
-                disturbance=r["disturbance"], stage_names=names)
+                disturbance=r["disturbance"], stage_names=names,
+                global_motion=r.get("router") == GLOBAL_MOTION)
         g.trials.extend(r["per_trial"])
         g.runs.append(i + 1)
         if g.force_band_n is None and r.get("force_band_n") is not None:
@@ -286,6 +289,8 @@ def _method_title(g: Group) -> str:
         t = f"{t} (φ of {g.phi})"
     if g.gate_n:
         t = f"{t} (contact gate {g.gate_n:g} N)"
+    if g.global_motion:
+        t = f"{t} (global motion)"
     return t if g.labels in REFERENCE_LABELS else f"{t} ({g.labels} labels)"
 
 
@@ -315,7 +320,8 @@ def _label_rank(labels: str | None) -> tuple[int, str]:
 def _row_key(g: Group) -> tuple:
     """Sort/identity key of a table row: method order, policy, labels, backend."""
     return (RUN_METHODS.index(g.method), g.policy, g.privileged, _label_rank(g.labels),
-            g.phi or "derived", g.gate_n or 0.0, g.train_backend or "", g.backend)
+            g.phi or "derived", g.gate_n or 0.0, g.train_backend or "", g.backend,
+            g.global_motion)
 
 
 def _describe_disturbance(d: Mapping[str, Any]) -> str:
@@ -379,7 +385,7 @@ def _rows_by(groups: Sequence[Group], key: Callable[[Group], tuple]) -> list[lis
 
 def _method_row(g: Group) -> tuple:
     return (g.method, g.policy, g.privileged, g.labels, g.phi or "derived", g.gate_n or 0.0,
-            g.backend)
+            g.backend, g.global_motion)
 
 
 def _by_task(row: Sequence[Group]) -> dict[str, Group]:
@@ -524,7 +530,7 @@ def _table_robustness(groups: Sequence[Group]) -> list[Table]:
 def _group_key_of(g: Group, undisturbed: bool = False) -> tuple:
     dist = None if undisturbed else g.disturbance
     return (g.task, g.backend, g.method, g.policy, g.privileged, g.labels, g.train_backend,
-            g.variant, json.dumps(dist, sort_keys=True))
+            g.variant, json.dumps(dist, sort_keys=True), g.global_motion)
 
 
 def _table_generalisation(groups: Sequence[Group]) -> list[Table]:

@@ -9,7 +9,7 @@ one ~0.5 s debounce, here engage and release have their own times). The local po
 while any axis is force-controlled. A missing or stale local output counts as "below threshold", so
 a silent local policy hands authority back to the global one after ``release_s``.
 
-Two routers (:data:`ROUTERS`, built by :func:`router_config`):
+Three routers (:data:`ROUTERS`, built by :func:`router_config`):
 
 * ``"paper"`` (``contact_gate_n=None``, what ``RouterConfig()`` gives): the mask alone. The router
   never looks at the measured wrench: an unintended contact that the local policy does not flag in
@@ -24,6 +24,12 @@ Two routers (:data:`ROUTERS`, built by :func:`router_config`):
   table (400-970 N impacts, controller faults). Touch-down still works: until contact the global
   policy keeps authority and its position targets carry the tool onto the surface; the local
   policy takes over once contact has lasted ``engage_s``.
+* ``"global-motion"`` (a further departure, for the ablation): contact-gated authority as above,
+  but under local authority only the interaction frame, the selection mask and the reference
+  wrench come from the local policy; the global policy's chunks keep driving the pose target of
+  the motion-controlled axes (``RouterConfig.motion = "global"``). Classical hybrid control with
+  a planner's motion: it tests whether the local policy's own motion is what holds a task back
+  (on scrape-easy its stroke slows down in contact: docs/evaluation.md).
 
 Releasing authority clears every force axis (the authors' code left this as a TODO); the scheduler
 makes the pose target continuous across both kinds of switch.
@@ -37,14 +43,18 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = ["RouterConfig", "RouterDecision", "Router", "GLOBAL", "LOCAL", "ROUTERS",
-           "PAPER", "CONTACT_GATED", "DEFAULT_ROUTER", "DEFAULT_CONTACT_GATE_N", "router_config"]
+           "PAPER", "CONTACT_GATED", "GLOBAL_MOTION", "MOTION_SOURCES", "DEFAULT_ROUTER",
+           "DEFAULT_CONTACT_GATE_N", "router_config"]
 
 GLOBAL = "global"
 LOCAL = "local"
 _NO_AXES = (False,) * 6
 PAPER = "paper"
 CONTACT_GATED = "contact-gated"
-ROUTERS = (CONTACT_GATED, PAPER)
+GLOBAL_MOTION = "global-motion"
+ROUTERS = (CONTACT_GATED, PAPER, GLOBAL_MOTION)
+#: Which policy's pose chunks drive the motion-controlled axes under local authority.
+MOTION_SOURCES = ("local", "global")
 DEFAULT_ROUTER = CONTACT_GATED
 DEFAULT_CONTACT_GATE_N = 1.0  # N: ControllerSettings.contact_threshold, "in contact" for the law
 
@@ -54,13 +64,15 @@ class RouterConfig:
     """``threshold_on`` / ``threshold_off``: mask probabilities (0..1) to engage / release an axis;
     ``engage_s`` / ``release_s``: how long (s) the probability must stay beyond them;
     ``contact_gate_n``: None (the paper's router) or the contact-force norm (N) below which the
-    mask counts as all zero (module docstring)."""
+    mask counts as all zero; ``motion``: whose pose chunks drive the motion-controlled axes under
+    local authority, ``"local"`` (the paper) or ``"global"`` (module docstring)."""
 
     threshold_on: float = 0.5
     threshold_off: float = 0.5
     engage_s: float = 0.2
     release_s: float = 0.5
     contact_gate_n: float | None = None
+    motion: str = "local"
 
     def __post_init__(self) -> None:
         if not (0.0 < self.threshold_off <= self.threshold_on < 1.0):
@@ -72,19 +84,24 @@ class RouterConfig:
         if self.contact_gate_n is not None and not (math.isfinite(self.contact_gate_n)
                                                     and self.contact_gate_n > 0):
             raise ValueError(f"contact_gate_n must be None or > 0 N, got {self.contact_gate_n}")
+        if self.motion not in MOTION_SOURCES:
+            raise ValueError(f"motion must be one of {MOTION_SOURCES}, got {self.motion!r}")
 
     @property
     def name(self) -> str:
-        """``"paper"`` (mask only) or ``"contact-gated"`` (module docstring)."""
+        """``"paper"`` (mask only), ``"contact-gated"`` or ``"global-motion"`` (module
+        docstring)."""
+        if self.motion == "global":
+            return GLOBAL_MOTION
         return PAPER if self.contact_gate_n is None else CONTACT_GATED
 
 
 def router_config(name: str = DEFAULT_ROUTER, contact_gate_n: float | None = None,
                   **kw) -> RouterConfig:
-    """The :class:`RouterConfig` of router ``name`` (:data:`ROUTERS`): ``"contact-gated"`` with
-    ``contact_gate_n`` N (None: :data:`DEFAULT_CONTACT_GATE_N`), or ``"paper"``, which takes no
-    gate. ``kw``: the other :class:`RouterConfig` fields. Raises ``ValueError`` for an unknown
-    name or a gate given to the paper's router."""
+    """The :class:`RouterConfig` of router ``name`` (:data:`ROUTERS`): ``"contact-gated"`` (and
+    ``"global-motion"``) with ``contact_gate_n`` N (None: :data:`DEFAULT_CONTACT_GATE_N`), or
+    ``"paper"``, which takes no gate. ``kw``: the other :class:`RouterConfig` fields. Raises
+    ``ValueError`` for an unknown name or a gate given to the paper's router."""
     if name not in ROUTERS:
         raise ValueError(f"unknown router {name!r}; routers are {', '.join(ROUTERS)}")
     if name == PAPER:
@@ -93,7 +110,8 @@ def router_config(name: str = DEFAULT_ROUTER, contact_gate_n: float | None = Non
                              f"{contact_gate_n}); use router {CONTACT_GATED!r}")
         return RouterConfig(contact_gate_n=None, **kw)
     gate = DEFAULT_CONTACT_GATE_N if contact_gate_n is None else contact_gate_n
-    return RouterConfig(contact_gate_n=gate, **kw)
+    motion = "global" if name == GLOBAL_MOTION else "local"
+    return RouterConfig(contact_gate_n=gate, motion=motion, **kw)
 
 
 @dataclass(frozen=True)

@@ -594,7 +594,11 @@ class Scheduler:
             self._latest_global = new_global
             self._global_end = new_global.t[-1]
         if dec.authority == LOCAL:
-            if dec.switched == "engage" or new_local is not None:
+            if c.router.motion == "global":  # the local policy sets frame, mask and wrench only
+                if new_global is not None:
+                    self._install(self.merger, new_global, g)
+                    self._count("global_applied")
+            elif dec.switched == "engage" or new_local is not None:
                 self._install(self._local_merger, self._local.chunk, g)
                 self._count("local_applied")
             self._set_force(self._local, dec.force_axes)
