@@ -16,6 +16,7 @@ from fp_adapter.cli.group import (
 )
 from fp_adapter.evaluation.results import TrialResult, json_default
 from fp_adapter.methods import RUN_METHODS
+from fp_adapter.runtime.router import ROUTERS
 
 RUN_METHOD_CHOICE = click.Choice(RUN_METHODS)
 
@@ -77,7 +78,7 @@ def _run_options(f):
             click.option("--demos", type=click.Path(exists=True, file_okay=False), default=None,
                          help="Demonstrations whose contact-force band the plots and "
                               "in_band_fraction use."),
-            click.option("--router", type=click.Choice(["contact-gated", "paper", "global-motion"]),
+            click.option("--router", type=click.Choice(list(ROUTERS)),
                          default="contact-gated", show_default=True,
                          help="contact-gated: no force axes while the measured contact force is "
                               "below the gate (a departure from the paper, see "
