@@ -150,7 +150,7 @@ class TrialResult:
 
     seed: int = _f(int)
     stages: dict = _f(dict)
-    success: bool = _f(bool)
+    success: bool | None = _f(bool)  # None: an unscored trial (no evaluator; never written)
     sim_s: float | None = _f((NUM, None), None, omit=True)
     wall_s: float | None = _f((NUM, None), None, omit=True)
     max_contact_force_n: float = _f(NUM)
