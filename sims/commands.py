@@ -26,8 +26,10 @@ __all__ = ["collect", "bench_controller_cmd", "bench_robot_loop_cmd"]
               help="Square camera resolution in px.")
 @click.option("--expert-option", "expert_options", multiple=True, metavar="KEY=VALUE",
               help="Option of the task's scripted expert (repeatable; recorded in each "
-                   "episode's meta), e.g. plug's recovery_fraction=0.6: that share of the "
-                   "episodes touches beside the hole and recovers.")
+                   "episode's meta), e.g. recovery_fraction=0.6 (plug, scrape): that share "
+                   "of the episodes errs as a learned policy does (plug: touches beside the "
+                   "hole; scrape: a short or late stroke) and recovers; learning imitates "
+                   "only the recovery.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON summary object.")
 def collect(task: str, backend: str, episodes: int, out: str, seed: int, workers: int,
             image_size: int, expert_options: tuple[str, ...], as_json: bool) -> None:

@@ -84,10 +84,14 @@ def _img(k: int, contact: bool, size: int = 16) -> np.ndarray:
                     axis=-1).astype(np.uint8)
 
 
-def write_labelled_episode(path: Path, seed: int = 0, duration: float = 1.6) -> Path:
+def write_labelled_episode(path: Path, seed: int = 0, duration: float = 1.6,
+                           imitation_from_s: float | None = None) -> Path:
     """1 kHz state, 15 Hz 'global' and 'wrist' cameras, 50 Hz labels ('synthetic') in world
-    axes: surface mode with mask z and the measured force while pressing, free before."""
+    axes: surface mode with mask z and the measured force while pressing, free before;
+    ``imitation_from_s``: the meta of a recovery demonstration."""
     meta = {"task": "synthetic-press", "backend": "none", "seed": seed, "parameters": {}}
+    if imitation_from_s is not None:
+        meta["imitation_from_s"] = imitation_from_s
     n = int(round(duration * 1000))
     with EpisodeWriter(path, meta) as w:
         for k in range(n):
@@ -161,6 +165,30 @@ def _fast_cfg(**kw) -> TrainConfig:
 
 
 # -- dataset windows ----------------------------------------------------------------------------
+def test_no_sample_comes_from_a_recovery_demonstrations_deliberate_error(episodes, tmp_path):
+    """A recovery demonstration (meta imitation_from_s = 0.9 s) gives the local and the
+    vision-global datasets the samples of the plain episode from 0.9 s on, the same ones, and
+    none before; its proprioception history still reaches back before 0.9 s."""
+    from fp_adapter.learning.vision_policy import build_dataset
+
+    rec = write_labelled_episode(tmp_path / episode_filename(0), seed=0, imitation_from_s=0.9)
+    plain = list_episodes(episodes)[0]
+    assert load_episode(rec).imitation_from_s == 0.9 and load_episode(plain).imitation_from_s == 0
+    a, b = (load_dataset([p], "synthetic", TINY.image_size, TINY.history, TINY.horizon,
+                         DerivedPhi(), phi_max_age=0.3).episodes[0] for p in (rec, plain))
+    later = b.t >= 0.9 - 1e-9
+    assert a.t.min() >= 0.9 - 1e-9 and np.array_equal(a.t, b.t[later]) and 0 < len(a.t) < len(b.t)
+    np.testing.assert_array_equal(a.actions, b.actions[later])
+    np.testing.assert_array_equal(a.proprio, b.proprio[later])
+    assert np.abs(a.proprio[0, 0, :3]).max() > 0, "the history reaches back before 0.9 s"
+    va, vb = (build_dataset([p], horizon=3, dt=0.1, size=16) for p in (rec, plain))
+    assert va["t"].min() >= 0.9 and np.array_equal(va["t"], vb["t"][vb["t"] >= 0.9])
+    np.testing.assert_array_equal(va["deltas"], vb["deltas"][vb["t"] >= 0.9])
+    for bad in (-0.5, float("nan"), "1"):
+        with pytest.raises(ValueError, match=r"meta\.imitation_from_s: (must be a finite|non-fin)"):
+            write_labelled_episode(tmp_path / episode_filename(1), imitation_from_s=bad)
+
+
 def test_hold_index_takes_the_latest_sample_at_or_before():
     times = np.array([0.0, 0.1, 0.2])
     assert hold_index(times, np.array([-1.0, 0.0, 0.05, 0.1, 0.19999, 0.2, 5.0])).tolist() == [

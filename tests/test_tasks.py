@@ -13,7 +13,7 @@ import pytest
 
 from fp_adapter.data.inspection import inspect_dir
 from fp_adapter.data.reader import list_episodes, load_episode
-from fp_adapter_sims.collect import collect
+from fp_adapter_sims.collect import collect, collect_episode
 from fp_adapter_sims.env import TaskEnv
 from fp_adapter_sims.experts import EXPERTS, make_expert
 from fp_adapter_sims.experts import run_expert as run_expert_episode
@@ -229,6 +229,51 @@ def test_plug_expert_recovers_from_a_touch_beside_the_hole():
         make_expert("plug", {"recovery_fraction": "2"})
     with pytest.raises(ValueError, match="push-and-flip expert .* has no option"):
         make_expert("push-and-flip", {"recovery_fraction": "1"})
+
+
+@pytest.mark.parametrize("seed, wrong", [(0, "short stroke"), (1, "late touch-down")])
+def test_scrape_expert_strokes_again_after_a_wrong_first_stroke(seed, wrong, tmp_path):
+    """recovery_fraction = 1: the first stroke stops short or touches down past the start edge
+    (the learned approach's errors), leaving cells on at its end: the last ones or the first ones;
+    the expert lifts, strokes again from before the first cell still on and clears the sticker.
+    The default (0) leaves the operator's draws, and so the plain demonstrations, as they were."""
+    env = TaskEnv(make_task("scrape-easy"), "pybullet")
+    obs, info = env.reset(seed=seed)
+    expert = make_expert("scrape-easy", {"recovery_fraction": "1"})
+    expert.reset(env, np.random.default_rng(seed + 10**6))
+    after_first = None
+    while True:
+        obs, _, terminated, truncated, info = env.step(expert.act(obs, info))
+        if after_first is None and expert.state == "lift":
+            after_first, t_first_lift = env.task.glue.released.copy(), obs["t"]
+        if terminated or truncated:
+            break
+    env.close()
+    assert info["success"], info["stages"]
+    assert expert.retries == 1
+    assert (expert.first_to is not None) == (wrong == "short stroke")
+    assert after_first is not None and not after_first.all()
+    assert 0.0 < expert.imitation_from_s < t_first_lift, "an imitation target from the recovery"
+    if wrong == "late touch-down":  # the collector records it (the same seeded episode)
+        out = collect_episode("scrape-easy", "pybullet", seed, tmp_path / "episode_000000.h5",
+                              image_size=16, expert_options={"recovery_fraction": 1.0})
+        assert load_episode(out["path"]).imitation_from_s == expert.imitation_from_s
+    if wrong == "short stroke":
+        assert after_first[0] and not after_first[-1]
+    else:
+        assert not after_first[0] and after_first[-1]
+    rng = lambda: np.random.default_rng(7)  # noqa: E731
+    env = TaskEnv(make_task("scrape-easy"), "pybullet")
+    env.reset(seed=seed)
+    plain, off = make_expert("scrape-easy"), make_expert("scrape-easy", {"recovery_fraction": 0})
+    plain.reset(env, rng())
+    off.reset(env, rng())
+    env.close()
+    assert not off.recovering and off.max_retries == plain.max_retries
+    assert off.imitation_from_s == 0.0
+    assert (plain.f_target, plain.alpha, plain.post) == (off.f_target, off.alpha, off.post)
+    with pytest.raises(ValueError, match=r"recovery_fraction must be in \[0, 1\], got -0.5"):
+        make_expert("scrape-hard", {"recovery_fraction": "-0.5"})
 
 
 def test_plug_expert_aim_error_lands_on_the_chamfer_and_slides_in():

@@ -223,6 +223,13 @@ class Episode:
         return self.meta["seed"]
 
     @property
+    def imitation_from_s(self) -> float:
+        """Episode time (s) from which the demonstration is an imitation target: 0 but in a
+        recovery demonstration, whose operator errs on purpose before it (``meta``'s
+        ``imitation_from_s``, checked on load)."""
+        return float(self.meta.get("imitation_from_s", 0.0))
+
+    @property
     def duration_s(self) -> float:
         """Span of the state stream (s)."""
         return float(self.state.t[-1] - self.state.t[0])

@@ -32,7 +32,10 @@ File layout (schema version :data:`SCHEMA_VERSION`; files of every version in
         task, backend         str (copies of meta["task"], meta["backend"])
         seed                  int (copy of meta["seed"])
         success               bool
-        meta_json             JSON object: the writer's meta (task, backend, seed, parameters, ...)
+        meta_json             JSON object: the writer's meta (task, backend, seed, parameters, ...);
+                              optional imitation_from_s (number >= 0, s, episode time): before
+                              it the operator made a deliberate error (a recovery
+                              demonstration), so learning takes no action target from it
         stages_json           JSON object {stage name: float}, e.g. 1.0 reached / 0.0 not
         created_unix          float, wall clock at finish (s since 1970; NOT the episode time base)
         fp_adapter_version    str
@@ -387,12 +390,17 @@ def _plain(obj: Any, where: str) -> Any:
 
 
 def _check_meta(meta: Any, fld: str = "meta") -> None:
-    """``meta`` has task (str), backend (str), seed (int) and parameters (dict)."""
+    """``meta`` has task (str), backend (str), seed (int) and parameters (dict), and
+    ``imitation_from_s``, where present, is a finite number >= 0 (s)."""
     _need(isinstance(meta, dict), fld, "must be a JSON object")
     for key, typ in (("task", str), ("backend", str), ("seed", int), ("parameters", dict)):
         _need(key in meta, f"{fld}.{key}", "missing")
         ok = isinstance(meta[key], typ) and not (typ is int and isinstance(meta[key], bool))
         _need(ok, f"{fld}.{key}", f"must be {typ.__name__}, got {type(meta[key]).__name__}")
+    if "imitation_from_s" in meta:
+        v = meta["imitation_from_s"]
+        ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v >= 0
+        _need(ok, f"{fld}.imitation_from_s", f"must be a finite number of s >= 0, got {v!r}")
 
 
 def _check_scalar_attrs(attrs: Mapping[str, Any], where: str) -> dict[str, Any]:

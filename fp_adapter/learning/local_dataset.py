@@ -4,7 +4,8 @@ Every quantity here has one definition shared by training and deployment
 (:mod:`fp_adapter.learning.local_inference` calls the same functions on its observation buffer):
 
 * **Samples** sit at the label times ``t`` (50 Hz, ``/labels/<method>``); a sample needs a wrist
-  frame at or before ``t`` (the latest one is used).
+  frame at or before ``t`` (the latest one is used), and none comes from before a recovery
+  demonstration's ``imitation_from_s`` (its operator's deliberate error).
 * **Streams are sampled causally**: :func:`hold_index` takes the latest sample at or before each
   query time (clamped to the first sample before the stream starts). No stream is assumed to have
   a fixed rate.
@@ -449,7 +450,8 @@ def load_episode_samples(path: str | os.PathLike, method: str, image_size: int, 
     cam = ep.images(camera)
     if len(cam) == 0:
         raise DemoFormatError(path, f"cameras/{camera}", "has no frames")
-    keep = t >= cam.t[0] - _TIME_TOL
+    # no sample before the first frame, nor from a recovery demonstration's deliberate error
+    keep = (t >= cam.t[0] - _TIME_TOL) & (t >= ep.imitation_from_s - _TIME_TOL)
     s = ep.state
     stream = PoseStream.from_pose7(s.t, s.tcp_pose, s.wrench)
     R_tcp = stream.R[hold_index(stream.t, t)]

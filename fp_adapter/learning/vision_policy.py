@@ -269,6 +269,8 @@ def _episode_samples(ep, horizon: int, dt: float, size: int, camera: str,
     imgs, poses, deltas, times = [], [], [], []
     for frames in zip(*seqs, strict=True):
         frame = frames[0]
+        if frame.t < ep.imitation_from_s:  # a recovery demonstration's deliberate error
+            continue
         i0 = int(np.clip(np.searchsorted(t, frame.t), 0, t.shape[0] - 1))
         p0, R0 = pose[i0, :3], R_all[i0]
         tk = frame.t + dt * np.arange(1, horizon + 1)
@@ -290,7 +292,8 @@ def build_dataset(paths: list[Path], horizon: int, dt: float, size: int,
     cameras of ``camera`` stacked along the channels), ``poses`` (S, 7) measured, ``deltas``
     (S, H, 6) of the ``targets`` poses (``"commanded"`` or ``"measured"``; past an episode's end
     as ``episode_end`` says) relative to them, ``episode`` (S,) indices into ``paths`` and ``t``
-    (S,) the image times (s from the episode's start)."""
+    (S,) the image times (s from the episode's start). No sample of a recovery demonstration
+    comes from before its ``imitation_from_s``."""
     from fp_adapter.data.reader import load_episode
 
     imgs, poses, deltas, epi, times = [], [], [], [], []

@@ -64,6 +64,10 @@ class Expert(ABC):
         self.t_state = 0.0
         self.speed = float(rng.uniform(0.8, 1.25))  # operator tempo
         self.segment: MinJerk | None = None
+        #: Episode time (s) from which this episode is an imitation target: an expert that errs
+        #: on purpose (a recovery demonstration) sets it where the recovery starts; the
+        #: collector records it as the episode meta's ``imitation_from_s``.
+        self.imitation_from_s = 0.0
 
     def goto(self, state: str, t: float) -> None:
         self.state = state

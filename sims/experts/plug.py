@@ -26,7 +26,8 @@ class PlugExpert(Expert):
     Option ``recovery_fraction`` (0-1, default 0): the share of episodes whose first touch lands
     1-8 mm beside the hole (the errors of the learned vision-only approach), pushed on at 8-15 N
     until it is felt; the expert then lifts off onto the hole's axis and inserts as usual.
-    Demonstrations of a recovery that the aligned expert never shows.
+    Demonstrations of a recovery that the aligned expert never shows; the episode is an imitation
+    target from the lift-off on (``imitation_from_s``), not the touch beside the hole.
 
     Option ``aim_error_mm`` (0-4.5, default 0): the operator aims the plug up to this far (mm,
     uniform over the disc) beside the hole's axis instead of within the clearance, as a person
@@ -101,6 +102,7 @@ class PlugExpert(Expert):
         if self.state == "touch":  # push onto the face beside the hole until it is felt
             f = float(np.linalg.norm(obs["wrench"][:3]))
             if f > 0.6 * self.f_touch or t - self.t_state > 1.5:
+                self.imitation_from_s = t  # the touch beside the hole was the error
                 self.p_from = tcp.copy()
                 self.goto("reaim", t)
             else:

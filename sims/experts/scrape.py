@@ -20,6 +20,16 @@ a lateral offset (+-3 mm) and where the stroke starts and ends (1.2-2 cm before 
 1-1.5 cm past the end edge), easing-off time (0.2-0.35 s) and the force added for a retry
 (2-3.5 N). The hard variant's commanded force stays within 38.5-47.5 N, inside the paper's 35-50 N
 band.
+
+Option ``recovery_fraction`` (0-1, default 0): the share of episodes whose first stroke goes wrong
+the way the learned vision-only approach's strokes do (measured on validation seeds, see
+docs/evaluation.md): half of them touch down past the start edge (15-40% of the sticker's length
+in, so the first cells stay on), half stop the stroke short (at 55-85% of the length). The
+operator then does what a person does on seeing cells still on: the usual retry, lift, move back
+to before the first cell still on, touch down and stroke to past the end edge (one retry more
+than the plain expert allows). Demonstrations of the second stroke that the plain expert rarely
+needs. The episode is an imitation target from the wrong stroke's touch-down (late touch-down) or
+its end (short stroke) on (``imitation_from_s``): the policies learn the recovery, not the error.
 """
 
 from __future__ import annotations
@@ -57,6 +67,14 @@ def blade_rotation(n_out: np.ndarray, s: np.ndarray, alpha: float, yaw: float = 
 class ScrapeExpert(Expert):
     """One class for both variants: the force level follows ``env.params["hard"]``."""
 
+    OPTIONS = {"recovery_fraction": float}
+
+    def __init__(self, recovery_fraction: float = 0.0) -> None:
+        if not 0.0 <= recovery_fraction <= 1.0:
+            raise ValueError(f"scrape expert: recovery_fraction must be in [0, 1], got "
+                             f"{recovery_fraction}")
+        self.recovery_fraction = float(recovery_fraction)
+
     def reset(self, env, rng) -> None:
         super().reset(env, rng)
         u = rng.uniform
@@ -80,6 +98,23 @@ class ScrapeExpert(Expert):
         self.retries = 0
         self.retry = False
         self.f_cmd = 0.0
+        # The first stroke's start and end, as fractions of the sticker's length (None: the plain
+        # expert's, before the start edge and past the end edge). The recovery's draws come last
+        # and only when enabled, so that recovery_fraction = 0 keeps every other draw.
+        self.first_from: float | None = None
+        self.first_to: float | None = None
+        self.max_retries = MAX_RETRIES
+        if self.recovery_fraction > 0.0 and rng.uniform() < self.recovery_fraction:
+            if rng.uniform() < 0.5:
+                self.first_from = float(u(0.15, 0.4))
+            else:
+                self.first_to = float(u(0.55, 0.85))
+            self.max_retries = MAX_RETRIES + 1
+
+    @property
+    def recovering(self) -> bool:
+        """Whether this episode's first stroke is the deliberately wrong one."""
+        return self.first_from is not None or self.first_to is not None
 
     # -- per step -----------------------------------------------------------------------------------
     def act(self, obs: dict, info: dict) -> MotionForceCommand:
@@ -124,7 +159,9 @@ class ScrapeExpert(Expert):
         self.R_blade = blade_rotation(self.n, self.s, self.alpha, self.yaw_err)
         self.R_from = self.R_tcp.copy()
         self.p_from = self.tcp.copy()
-        self.p_touch = self._on_face(-self.pre)
+        length = pv["sticker_length"]
+        start = -self.pre if self.first_from is None else self.first_from * length
+        self.p_touch = self._on_face(start)
         self.goto("above", t)
 
     def _above(self, t, pv):
@@ -138,6 +175,8 @@ class ScrapeExpert(Expert):
     def _descend(self, t, pv):
         p, v, done = self.move(t, self.p_from, self.p_touch + 0.006 * self.n, 0.06)
         if done:
+            if self.retries == 0 and self.first_from is not None:
+                self.imitation_from_s = t  # the late approach was the error; the rest is not
             self.p_hold = self._plane(self.p_touch)
             self.n_touch = 0
             self.goto("touch", t)
@@ -165,10 +204,15 @@ class ScrapeExpert(Expert):
 
     def _scrape(self, t, pv):
         length = pv["sticker_length"]
-        end = self._plane(self._on_face(length + self.post))
+        to = length + self.post
+        if self.retries == 0 and self.first_to is not None:
+            to = self.first_to * length
+        end = self._plane(self._on_face(to))
         p, v, done = self.move(t, self.p_from, end, self.scrape_speed)
         if done or self.released.all():
-            self.retry = not self.released.all() and self.retries < MAX_RETRIES
+            if self.retries == 0 and self.first_to is not None:
+                self.imitation_from_s = t  # the short stroke was the error; its end is not
+            self.retry = not self.released.all() and self.retries < self.max_retries
             self.f_from = self.f_cmd
             self.goto("ease", t)
             return None
