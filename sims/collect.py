@@ -61,9 +61,9 @@ def collect_episode(task_name: str, backend: str, seed: int, path: str | Path,
             if truncated or (t_success is not None and obs["t"] - t_success >= TAIL_S):
                 break
         metrics = task.metrics(env.be)
-        if expert.imitation_from_s > 0.0:
-            writer.update_meta({"imitation_from_s": float(expert.imitation_from_s)})
-        writer.update_meta({"metrics": metrics, "faults": list(env.faults),
+        recovery = ({"imitation_from_s": float(expert.imitation_from_s)}
+                    if expert.imitation_from_s > 0.0 else {})
+        writer.update_meta({**recovery, "metrics": metrics, "faults": list(env.faults),
                             "operator": {k: v for k, v in vars(expert).items()
                                          if isinstance(v, float)},
                             "max_abs_wrench": env.max_wrench.round(3).tolist()})

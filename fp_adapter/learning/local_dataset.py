@@ -70,6 +70,7 @@ from fp_adapter.spatial import matrices_to_rot6d, rot6d_to_matrices, unit_quats_
 
 __all__ = [
     "DT",
+    "imitated",
     "PROPRIO_FEATURES",
     "PoseStream",
     "EpisodeSamples",
@@ -107,6 +108,12 @@ PROPRIO_FEATURES = (
 )
 FORCE_COLUMNS = slice(9, 15)  # f_x .. m_z in PROPRIO_FEATURES
 _TIME_TOL = 1e-9  # s: a sample stamped at the query time counts as "at or before" it
+
+
+def imitated(ep: Episode, t: np.ndarray) -> np.ndarray:
+    """Which episode times ``t`` (s) are imitation targets: all but those before a recovery
+    demonstration's ``imitation_from_s`` (its operator's deliberate error)."""
+    return np.asarray(t) >= ep.imitation_from_s - _TIME_TOL
 _STD_FLOOR = 1e-3
 _WRENCH_STD_FLOOR = 0.1  # N / N*m
 # Floors of the input standard deviations, in each feature's units: what a deployment may vary
@@ -451,7 +458,7 @@ def load_episode_samples(path: str | os.PathLike, method: str, image_size: int, 
     if len(cam) == 0:
         raise DemoFormatError(path, f"cameras/{camera}", "has no frames")
     # no sample before the first frame, nor from a recovery demonstration's deliberate error
-    keep = (t >= cam.t[0] - _TIME_TOL) & (t >= ep.imitation_from_s - _TIME_TOL)
+    keep = (t >= cam.t[0] - _TIME_TOL) & imitated(ep, t)
     s = ep.state
     stream = PoseStream.from_pose7(s.t, s.tcp_pose, s.wrench)
     R_tcp = stream.R[hold_index(stream.t, t)]

@@ -253,7 +253,7 @@ def VisionMotorNet(cfg: VisionPolicyConfig):  # noqa: N802 - a module factory na
 # -- data -----------------------------------------------------------------------------------------
 def _episode_samples(ep, horizon: int, dt: float, size: int, camera: str,
                      targets: str = "commanded", episode_end: str = "hold"):
-    from fp_adapter.learning.local_dataset import target_stream
+    from fp_adapter.learning.local_dataset import imitated, target_stream
     from fp_adapter.runtime.action_chunk import matrices_to_rotvecs
 
     st = ep.state
@@ -269,7 +269,7 @@ def _episode_samples(ep, horizon: int, dt: float, size: int, camera: str,
     imgs, poses, deltas, times = [], [], [], []
     for frames in zip(*seqs, strict=True):
         frame = frames[0]
-        if frame.t < ep.imitation_from_s:  # a recovery demonstration's deliberate error
+        if not imitated(ep, frame.t):  # a recovery demonstration's deliberate error
             continue
         i0 = int(np.clip(np.searchsorted(t, frame.t), 0, t.shape[0] - 1))
         p0, R0 = pose[i0, :3], R_all[i0]

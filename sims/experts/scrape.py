@@ -103,18 +103,21 @@ class ScrapeExpert(Expert):
         # and only when enabled, so that recovery_fraction = 0 keeps every other draw.
         self.first_from: float | None = None
         self.first_to: float | None = None
-        self.max_retries = MAX_RETRIES
         if self.recovery_fraction > 0.0 and rng.uniform() < self.recovery_fraction:
             if rng.uniform() < 0.5:
                 self.first_from = float(u(0.15, 0.4))
             else:
                 self.first_to = float(u(0.55, 0.85))
-            self.max_retries = MAX_RETRIES + 1
 
     @property
     def recovering(self) -> bool:
         """Whether this episode's first stroke is the deliberately wrong one."""
         return self.first_from is not None or self.first_to is not None
+
+    @property
+    def max_retries(self) -> int:
+        """Strokes after the first: one more when the first was the deliberately wrong one."""
+        return MAX_RETRIES + int(self.recovering)
 
     # -- per step -----------------------------------------------------------------------------------
     def act(self, obs: dict, info: dict) -> MotionForceCommand:
